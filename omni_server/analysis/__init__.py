@@ -1,0 +1,1 @@
+"""Offline analysis: workspace maps and, later, recordings (paper sections V and VI)."""

@@ -1,0 +1,79 @@
+"""``omni-server bench kinematics``: per-tick and batch cost of eqs. 2, 15 and 19, numba vs numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .. import kinematics as kin
+from . import median_s, per_call_ns
+
+BATCH = 1_000_000
+
+
+def numpy_forward_jacobian(Q: np.ndarray, arm: kin.Arm) -> tuple[np.ndarray, np.ndarray]:
+    """The plain numpy comparison: eqs. 2 and 15 vectorised over (N, 3) rad."""
+    s, c = np.sin(Q), np.cos(Q)
+    s1, s2, s3 = s.T
+    c1, c2, c3 = c.T
+    reach = arm.L1 * c2 + arm.L2 * s3
+    X = np.stack([-s1 * reach, arm.L3 - arm.L2 * c3 + arm.L1 * s2, -arm.L4 + c1 * reach], axis=-1)
+    J = np.empty((len(Q), 3, 3))
+    J[:, 0] = np.stack([-c1 * reach, arm.L1 * s1 * s2, -arm.L2 * c3 * s1], axis=-1)
+    J[:, 1] = np.stack([np.zeros_like(c2), arm.L1 * c2, arm.L2 * s3], axis=-1)
+    J[:, 2] = np.stack([-s1 * reach, -arm.L1 * s2 * c1, arm.L2 * c3 * c1], axis=-1)
+    return X, J
+
+
+def numpy_tick(q: np.ndarray, F: np.ndarray, arm: kin.Arm):
+    X, J = numpy_forward_jacobian(q[None, :], arm)
+    return X[0], J[0], J[0].T @ F
+
+
+@njit(cache=True, nogil=True)
+def _jitted_caller(Q, F, p, x, J, tau):
+    """Calls the tick kernel once per row, as the servo loop will; returns a checksum."""
+    acc = 0.0
+    for i in range(Q.shape[0]):
+        kin.tick_into(Q[i], F, p, x, J, tau)
+        acc += tau[0]
+    return acc
+
+
+def run(config, args) -> dict:
+    arm = config.device.arm
+    p = arm.params
+    rng = np.random.default_rng(0)
+    q = np.array([0.1, 0.4, 0.6])
+    F = np.array([0.5, -1.0, 0.25])
+    x, J, tau = np.empty(3), np.empty((3, 3)), np.empty(3)
+
+    tick_api = per_call_ns(lambda: kin.tick_into(q, F, p, x, J, tau), 20_000)
+    tick_public = per_call_ns(lambda: (kin.forward(q, arm), kin.jacobian(q, arm), kin.joint_torques(q, F, arm)), 2_000)
+    tick_numpy = per_call_ns(lambda: numpy_tick(q, F, arm), 2_000)
+    Qs = rng.uniform(-1, 1, (100_000, 3))
+    _jitted_caller(Qs[:10], F, p, x, J, tau)
+    inside = median_s(lambda: _jitted_caller(Qs, F, p, x, J, tau)) / len(Qs) * 1e9
+
+    Q = rng.uniform(-1.5, 1.5, (BATCH, 3))
+    X, JB = np.empty((BATCH, 3)), np.empty((BATCH, 3, 3))
+    t_numba = median_s(lambda: kin._forward_jacobian_batch(Q, p, X, JB))
+    t_numpy = median_s(lambda: numpy_forward_jacobian(Q, arm), repeats=5)
+    return {
+        "per_tick": {
+            "what": "forward + jacobian + joint_torques on preallocated arrays, one call",
+            "numba_from_python_ns": tick_api,
+            "numba_inside_jitted_caller_ns": inside,
+            "public_api_3_calls_ns": tick_public,
+            "numpy_ns": tick_numpy,
+            "numpy_over_numba_from_python": tick_numpy["median_ns"] / tick_api["median_ns"],
+            "targets": {"from_python_ns_max": 2000, "inside_jitted_ns_max": 300},
+        },
+        "batch": {
+            "what": f"forward + jacobian over {BATCH:,} configurations, one core",
+            "numba_configs_per_s": BATCH / t_numba,
+            "numpy_configs_per_s": BATCH / t_numpy,
+            "numba_over_numpy": t_numpy / t_numba,
+            "target_configs_per_s_min": 25e6,
+        },
+    }

@@ -1,0 +1,90 @@
+"""``omni-server``: the command line.
+
+Global options (``--config``, ``--set``) may stand before or after the command. Exit codes: 0
+success, 2 usage, and each ``OmniError`` subclass its own (see ``errors.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from . import __version__
+from .config import Config, load_config
+from .errors import OmniError
+
+
+def _common(parser: argparse.ArgumentParser, suppress: bool) -> None:
+    default = argparse.SUPPRESS if suppress else None
+    parser.add_argument("--config", metavar="PATH", default=default, help="config TOML file (default: built-in defaults, as in config.toml)")
+    parser.add_argument(
+        "--set", metavar="KEY=VALUE", action="append", dest="overrides", default=argparse.SUPPRESS if suppress else [],
+        help="override one config value, e.g. --set device.max_force=2.0 (repeatable)",
+    )  # fmt: skip
+
+
+def _cmd_workspace(config: Config, args) -> int:
+    from .analysis import workspace
+
+    arm = config.device.arm
+    summary = workspace.summarize(arm, n=args.grid)
+    lo, hi = summary.bbox_min, summary.bbox_max
+    print(f"device: {config.device.device_model.label}, {summary.samples} admissible configurations sampled")
+    print("bounding box (m):  " + "  ".join(f"{a} [{l:+.4f}, {h:+.4f}]" for a, l, h in zip("xyz", lo, hi)))
+    print(f"manipulability (m^3): min {summary.manipulability_min:.3e}  max {summary.manipulability_max:.3e}")
+    print(
+        f"near a singularity: {100 * summary.near_singular_joint_fraction:.1f} % of joint space, "
+        f"{100 * summary.near_singular_volume_fraction:.2f} % of Cartesian volume"
+    )
+    if args.out:
+        print(f"wrote {workspace.plot(arm, summary, args.out)}")
+    if args.json:
+        print(json.dumps(summary.as_dict()))
+    return 0
+
+
+def _cmd_bench(config: Config, args) -> int:
+    from . import bench
+
+    print(json.dumps({args.name: bench.load(args.name).run(config, args)}, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .bench import BENCHMARKS
+
+    parser = argparse.ArgumentParser(prog="omni-server", description="Real-time haptic rendering server for the PHANToM OMNI / Geomagic Touch.")
+    parser.add_argument("--version", action="version", version=f"omni-server {__version__}")
+    _common(parser, suppress=False)
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    ws = commands.add_parser("workspace", help="map the reachable workspace and its manipulability (paper section VI)")
+    ws.add_argument("--out", default="workspace.png", help="PNG to write (default: %(default)s); '' for none")
+    ws.add_argument("--grid", type=int, default=41, help="samples per joint axis (default: %(default)s)")
+    ws.add_argument("--json", action="store_true", help="also print the summary as JSON")
+    ws.set_defaults(handler=_cmd_workspace)
+
+    be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
+    be.add_argument("name", choices=sorted(BENCHMARKS))
+    be.set_defaults(handler=_cmd_bench)
+
+    for sub in commands.choices.values():
+        _common(sub, suppress=True)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        config = load_config(args.config, args.overrides)
+        return args.handler(config, args)
+    except OmniError as e:
+        print(f"omni-server: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

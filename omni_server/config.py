@@ -1,0 +1,203 @@
+"""Configuration: one TOML file (tomllib) plus ``--set key=value`` overrides -> frozen dataclasses.
+
+Every section is a frozen dataclass whose fields carry their own range checks (see ``setting``).
+Loading rejects unknown keys, wrong types and out-of-range values with a ``ConfigError`` that
+names the file (or ``--set``), the dotted key and the reason. The defaults here are the
+documented ``config.toml`` at the repository root; a test keeps the two equal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .device import MODELS, DeviceModel
+from .errors import ConfigError
+from .kinematics import Arm
+
+DEFAULTS_SOURCE = "<built-in defaults>"
+SET_SOURCE = "--set"
+
+
+def setting(default, *, gt=None, ge=None, le=None, choices=None, doc: str = ""):
+    """A config field with its default, its bounds and a line of documentation."""
+    return field(default=default, metadata={"gt": gt, "ge": ge, "le": le, "choices": choices, "doc": doc})
+
+
+_OMNI = MODELS["omni"]
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """``[device]``: which device, its arm geometry (m), joint limits (rad) and safe limits."""
+
+    model: str = setting("omni", choices=tuple(MODELS), doc="device model")
+    L1: float = setting(_OMNI.arm.L1, gt=0.0, le=0.5, doc="upper arm length (m)")
+    L2: float = setting(_OMNI.arm.L2, gt=0.0, le=0.5, doc="forearm length (m)")
+    L3: float = setting(_OMNI.arm.L3, ge=-0.5, le=0.5, doc="vertical offset of the base frame (m)")
+    A: float = setting(_OMNI.arm.A, ge=-0.5, le=0.5, doc="depth offset of the base frame (m)")
+    waist: tuple[float, float] = setting(_OMNI.arm.waist, doc="theta1 limits (rad)")
+    shoulder: tuple[float, float] = setting(_OMNI.arm.shoulder, doc="theta2 limits (rad)")
+    elbow: tuple[float, float] = setting(_OMNI.arm.elbow, doc="theta3 - theta2 limits (rad)")
+    max_force: float = setting(_OMNI.max_force, gt=0.0, doc="force limit (N), at most the model's")
+    max_stiffness: float = setting(_OMNI.max_stiffness, gt=0.0, doc="stiffness limit (N/m), at most the model's")
+    max_damping: float = setting(_OMNI.max_damping, ge=0.0, doc="damping limit (N s/m), at most the model's")
+
+    @staticmethod
+    def defaults_for(table: dict) -> dict:
+        """A model's nominal limits are the defaults of the fields the table leaves out."""
+        m = MODELS.get(table.get("model", "omni"))
+        if m is None:
+            return {}
+        return {"max_force": m.max_force, "max_stiffness": m.max_stiffness, "max_damping": m.max_damping}
+
+    def problems(self) -> list[tuple[str, str]]:
+        """Checks across fields: (field, reason) pairs, empty when the section is sound."""
+        found = []
+        for name in ("waist", "shoulder", "elbow"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                found.append((name, f"lower limit {lo} must be below upper limit {hi}"))
+        m = self.device_model
+        for name in ("max_force", "max_stiffness", "max_damping"):
+            if getattr(self, name) > getattr(m, name):
+                found.append((name, f"{getattr(self, name)} exceeds the {m.label}'s nominal {getattr(m, name)}"))
+        return found
+
+    @property
+    def device_model(self) -> DeviceModel:
+        return MODELS[self.model]
+
+    @property
+    def arm(self) -> Arm:
+        return Arm(self.L1, self.L2, self.L3, self.A, self.waist, self.shoulder, self.elbow)
+
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; one attribute per TOML table."""
+
+    device: DeviceConfig = field(default_factory=DeviceConfig)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] = ()) -> Config:
+    """Read ``path`` (or the built-in defaults when None) and apply ``key=value`` overrides."""
+    if path is None:
+        source, table = DEFAULTS_SOURCE, {}
+    else:
+        source = str(path)
+        try:
+            table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(source, "", "file not found") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(source, "", f"cannot read: {e}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(source, "", f"not valid TOML: {e}") from None
+    overridden = set()
+    for item in overrides:
+        key, value = parse_override(item)
+        _set_dotted(table, key, value)
+        overridden.add(key)
+
+    def source_of(key: str) -> str:
+        return SET_SOURCE if key in overridden else source
+
+    return _build(Config, table, "", source_of)
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """``device.max_force=2.0`` -> ("device.max_force", 2.0); the value is read as TOML, else as text."""
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(SET_SOURCE, item, "expected KEY=VALUE with a dotted key, e.g. device.max_force=2.0")
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return key, value
+
+
+def _set_dotted(table: dict, key: str, value) -> None:
+    *parents, leaf = key.split(".")
+    node = table
+    for i, part in enumerate(parents):
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(SET_SOURCE, ".".join(parents[: i + 1]), "is a value, not a table")
+    node[leaf] = value
+
+
+def _build(cls, table, prefix: str, source_of):
+    def dotted(name: str) -> str:
+        return f"{prefix}.{name}" if prefix else name
+
+    if not isinstance(table, dict):
+        raise ConfigError(source_of(prefix), prefix, f"must be a table, got {type(table).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    for key in table:
+        if key not in fields:
+            raise ConfigError(source_of(dotted(key)), dotted(key), f"unknown key (expected one of: {', '.join(fields)})")
+    defaults = cls.defaults_for(table) if hasattr(cls, "defaults_for") else {}
+    values = {}
+    for name, f in fields.items():
+        key = dotted(name)
+        kind = hints[name]
+        if dataclasses.is_dataclass(kind):
+            values[name] = _build(kind, table.get(name, {}), key, source_of)
+            continue
+        if name in table:
+            values[name] = _coerce(table[name], kind, f.metadata, key, source_of(key))
+        elif name in defaults:
+            values[name] = defaults[name]
+    obj = cls(**values)
+    for name, reason in obj.problems() if hasattr(obj, "problems") else ():
+        raise ConfigError(source_of(dotted(name)), dotted(name), reason)
+    return obj
+
+
+def _coerce(value, kind, meta, key: str, source: str):
+    def fail(reason: str):
+        raise ConfigError(source, key, reason)
+
+    origin = typing.get_origin(kind)
+    if origin is tuple:
+        items = typing.get_args(kind)
+        if not isinstance(value, (list, tuple)) or len(value) != len(items):
+            fail(f"must be a list of {len(items)} numbers, got {value!r}")
+        return tuple(_coerce(v, t, {}, key, source) for v, t in zip(value, items))
+    if kind is bool:
+        if not isinstance(value, bool):
+            fail(f"must be true or false, got {value!r}")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail(f"must be an integer, got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail(f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            fail(f"must be finite, got {value!r}")
+    elif kind is str:
+        if not isinstance(value, str):
+            fail(f"must be a string, got {value!r}")
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        fail(f"must be one of {', '.join(map(repr, meta['choices']))}, got {value!r}")
+    if meta.get("gt") is not None and not value > meta["gt"]:
+        fail(f"must be greater than {meta['gt']}, got {value!r}")
+    if meta.get("ge") is not None and not value >= meta["ge"]:
+        fail(f"must be at least {meta['ge']}, got {value!r}")
+    if meta.get("le") is not None and not value <= meta["le"]:
+        fail(f"must be at most {meta['le']}, got {value!r}")
+    return value

@@ -1,0 +1,38 @@
+"""One exception root for the whole server, with a specific subclass per kind of failure.
+
+Each class carries the process exit code the CLI uses for it, so a script driving
+``omni-server`` can tell a bad config from an unreachable point from a driver fault.
+"""
+
+from __future__ import annotations
+
+
+class OmniError(Exception):
+    """Root of every error omni_server raises on purpose."""
+
+    exit_code = 1
+
+
+class ConfigError(OmniError):
+    """A config file or ``--set`` override is malformed: names the file, the dotted key and why."""
+
+    exit_code = 3
+
+    def __init__(self, source: str, key: str, reason: str):
+        self.source = source
+        self.key = key
+        self.reason = reason
+        where = f"{source}: {key}" if key else source
+        super().__init__(f"{where}: {reason}")
+
+
+class UnreachableError(OmniError):
+    """A Cartesian point has no admissible joint configuration (inverse kinematics)."""
+
+    exit_code = 4
+
+    def __init__(self, point, reason: str):
+        self.point = tuple(float(v) for v in point)
+        self.reason = reason
+        x, y, z = self.point
+        super().__init__(f"point ({x:.6g}, {y:.6g}, {z:.6g}) m is unreachable: {reason}")
