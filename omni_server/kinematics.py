@@ -295,35 +295,45 @@ def _inverse_batch(X, p, Q, status):
         status[i] = inverse_into(X[i], p, Q[i])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _adj_solve(m, b0, b1, b2, det):
+    """adj(M) b / det for a row-major 3x3 ``m`` (eq. 17's J^-1 = adj(J) / det J, applied to b)."""
+    out = np.empty(3)
+    for r in range(3):
+        acc = 0.0
+        for c, b in ((0, b0), (1, b1), (2, b2)):
+            # adj(M)[r, c] is the cofactor of M[c, r].
+            c1, c2 = (c + 1) % 3, (c + 2) % 3
+            r1, r2 = (r + 1) % 3, (r + 2) % 3
+            acc += (m[3 * c1 + r1] * m[3 * c2 + r2] - m[3 * c1 + r2] * m[3 * c2 + r1]) * b
+        out[r] = acc / det
+    return out
+
+
 @njit(cache=True, nogil=True)
 def _joint_velocity_batch(Q, Xd, p, w0, lam_max, Qd, damped):
     """Eqs. 16-17 (qdot = adj(J) xdot / det J); damped least squares where |det J| < w0."""
-    A = np.empty((3, 3))
     for i in range(Q.shape[0]):
         j = _jac(Q[i, 0], Q[i, 1], Q[i, 2], p)
         det = _det(Q[i, 1], Q[i, 2], p)
         w = abs(det)
-        if w >= w0:
-            # adj(J) = transposed cofactors (eq. 17).
-            for r in range(3):
-                r1, r2 = (r + 1) % 3, (r + 2) % 3
-                for c in range(3):
-                    c1, c2 = (c + 1) % 3, (c + 2) % 3
-                    A[c, r] = j[3 * r1 + c1] * j[3 * r2 + c2] - j[3 * r1 + c2] * j[3 * r2 + c1]
-            for r in range(3):
-                Qd[i, r] = (A[r, 0] * Xd[i, 0] + A[r, 1] * Xd[i, 1] + A[r, 2] * Xd[i, 2]) / det
-            damped[i] = False
-        else:
-            # qdot = J^T (J J^T + lam^2 I)^-1 xdot, lam growing as the manipulability falls.
-            lam2 = (lam_max * (1.0 - w / w0)) ** 2
-            Jm = np.empty((3, 3))
-            for r in range(3):
-                for c in range(3):
-                    Jm[r, c] = j[3 * r + c]
-            M = Jm @ Jm.T + lam2 * np.eye(3)
-            y = np.linalg.solve(M, Xd[i].copy())
-            Qd[i] = Jm.T @ y
-            damped[i] = True
+        damped[i] = w < w0
+        if not damped[i]:
+            Qd[i] = _adj_solve(j, Xd[i, 0], Xd[i, 1], Xd[i, 2], det)
+            continue
+        # qdot = J^T (J J^T + lam^2 I)^-1 xdot, lam growing as the manipulability falls.
+        lam2 = (lam_max * (1.0 - w / w0)) ** 2
+        m = [0.0] * 9
+        for r in range(3):
+            for c in range(3):
+                m[3 * r + c] = j[3 * r] * j[3 * c] + j[3 * r + 1] * j[3 * c + 1] + j[3 * r + 2] * j[3 * c + 2]
+            m[4 * r] += lam2
+        det_m = (
+            m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6])
+        )
+        y = _adj_solve(m, Xd[i, 0], Xd[i, 1], Xd[i, 2], det_m)
+        for c in range(3):
+            Qd[i, c] = j[c] * y[0] + j[3 + c] * y[1] + j[6 + c] * y[2]
 
 
 @njit(cache=True, nogil=True)
