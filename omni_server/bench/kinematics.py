@@ -57,7 +57,7 @@ def run(config, args) -> dict:
 
     Q = rng.uniform(-1.5, 1.5, (BATCH, 3))
     X, JB = np.empty((BATCH, 3)), np.empty((BATCH, 3, 3))
-    t_numba = median_s(lambda: kin._forward_jacobian_batch(Q, p, X, JB))
+    t_numba = median_s(lambda: kin._forward_jacobian_batch(Q, p, X, JB), repeats=15)
     t_numpy = median_s(lambda: numpy_forward_jacobian(Q, arm), repeats=5)
     return {
         "per_tick": {
