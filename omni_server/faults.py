@@ -1,0 +1,53 @@
+"""Fault and safety flags: one bit each, shared by the rendering kernels and the servo loop.
+
+A tick's ``flags`` word says why its force is what it is. Any bit in ``ZEROING`` forced the force
+to zero in that tick.
+"""
+
+NONE = 0
+#: The rendered force, tip position or velocity was NaN or Inf.
+NONFINITE = 1 << 0
+#: The tip moved faster than the software velocity limit.
+VELOCITY_LIMIT = 1 << 1
+#: The proxy or tip left the region the local geometry covers.
+GEOMETRY_EXHAUSTED = 1 << 2
+#: The local geometry was not refreshed in time (scene thread stalled).
+GEOMETRY_STALE = 1 << 3
+#: The driver reported an error, or returned non-finite joint angles.
+DRIVER_ERROR = 1 << 4
+#: Too many consecutive ticks overran their deadline.
+OVERRUN = 1 << 5
+#: The edge thread (publishing, recording) stopped draining the ring.
+EDGE_DEAD = 1 << 6
+#: Shutdown was requested: the force ramps out, then the loop stops.
+SHUTDOWN = 1 << 7
+#: The force was clamped to the device's limit (informational, does not zero the force).
+CLAMPED = 1 << 8
+#: The force is ramping in after start or after a fault (informational).
+RAMPING = 1 << 9
+#: The passivity controller added damping this tick (informational).
+PASSIVITY = 1 << 10
+#: The stylus is in contact with a surface (informational).
+CONTACT = 1 << 11
+
+ZEROING = NONFINITE | VELOCITY_LIMIT | GEOMETRY_EXHAUSTED | GEOMETRY_STALE | DRIVER_ERROR | OVERRUN | EDGE_DEAD
+
+NAMES = {
+    NONFINITE: "nonfinite",
+    VELOCITY_LIMIT: "velocity_limit",
+    GEOMETRY_EXHAUSTED: "geometry_exhausted",
+    GEOMETRY_STALE: "geometry_stale",
+    DRIVER_ERROR: "driver_error",
+    OVERRUN: "overrun",
+    EDGE_DEAD: "edge_dead",
+    SHUTDOWN: "shutdown",
+    CLAMPED: "clamped",
+    RAMPING: "ramping",
+    PASSIVITY: "passivity",
+    CONTACT: "contact",
+}
+
+
+def describe(flags: int) -> list[str]:
+    """The names of the bits set in ``flags``."""
+    return [name for bit, name in NAMES.items() if flags & bit]

@@ -1,0 +1,89 @@
+"""The surface proxy (god-object, Zilles & Salisbury 1995): a point that follows the tip in free
+space and never passes through a surface, sliding along up to three constraint planes.
+
+Each tick it moves from where it was toward the tip (the goal). Every surface it would cross
+becomes a constraint plane, offset by ``SKIN`` to the proxy's side; the next subgoal is the point
+nearest the goal on the active planes. Constraints the goal no longer presses on are released, so
+the proxy slides off convex edges and settles into concave edges (two planes) and corners (three).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .geometry import axpy, dot, first_crossing, project_on_planes, sub, vec
+
+#: The proxy rests this far (m) on the free side of a surface, so it never starts a segment on one.
+#: It adds at most stiffness x SKIN (< 1e-9 N for stiffness < 1000 N/m) to the force.
+SKIN = 1e-12
+MAX_CONSTRAINTS = 3
+MAX_ITERATIONS = 8
+#: Slack (m) when checking that a subgoal is on the free side of every active plane.
+PLANE_SLACK = 1e-13
+
+
+@njit(cache=True, nogil=True)
+def _subgoal(goal, nx, ny, nz, d, tri, nact, fallback):
+    """Project the goal on the smallest subset of active planes that includes the newest one and
+    leaves the result on the free side of all of them; drop the others. Returns (target, nact)."""
+    newest = nact - 1
+    idx = np.empty(3, dtype=np.int64)
+    # Candidate subsets, newest plane always in: {new}, {new, 0}, {new, 1}, {0, 1, new}.
+    for size in range(1, nact + 1):
+        for other in range(newest if size == 2 else 1):
+            idx[0] = newest
+            if size == 2:
+                idx[1] = other
+            elif size == 3:
+                idx[1], idx[2] = 0, 1
+            x, ok = project_on_planes(goal, nx, ny, nz, d, idx, size)
+            if not ok:
+                continue
+            free = True
+            for j in range(nact):
+                if nx[j] * x[0] + ny[j] * x[1] + nz[j] * x[2] - d[j] < -PLANE_SLACK:
+                    free = False
+            if not free:
+                continue
+            # Keep only the chosen planes, in slots 0..size-1.
+            keep_nx, keep_ny, keep_nz = nx[idx[:size]].copy(), ny[idx[:size]].copy(), nz[idx[:size]].copy()
+            keep_d, keep_tri = d[idx[:size]].copy(), tri[idx[:size]].copy()
+            nx[:size], ny[:size], nz[:size], d[:size], tri[:size] = keep_nx, keep_ny, keep_nz, keep_d, keep_tri
+            return x, size
+    return fallback, nact
+
+
+@njit(cache=True, nogil=True)
+def solve_proxy(proxy, goal, tris, normals, two_sided, count, constraints):
+    """Move the proxy toward the goal without crossing any of the ``count`` local triangles.
+
+    proxy, goal: 3-tuples (m). constraints: (MAX_CONSTRAINTS, 5) float64 output, one active
+    plane per row: unit normal toward the free side (3), offset d with n . x = d (m), triangle index.
+    Returns (new proxy 3-tuple, number of active constraints).
+    """
+    nx, ny, nz, d = np.empty(4), np.empty(4), np.empty(4), np.empty(4)
+    tri = np.empty(4, dtype=np.int64)
+    p = proxy
+    target = goal
+    nact = 0
+    for _ in range(MAX_ITERATIONS):
+        i, t, side = first_crossing(p, target, tris, normals, two_sided, count)
+        if i < 0:
+            p = target
+            if nact > 0 and first_crossing(p, goal, tris, normals, two_sided, count)[0] < 0:
+                p, nact = goal, 0  # the goal is free again: every constraint releases
+            break
+        n = (side * normals[i, 0], side * normals[i, 1], side * normals[i, 2])
+        offset = dot(n, vec(tris[i, 0])) + SKIN
+        hit = axpy(t, sub(target, p), p)
+        p = axpy(offset - dot(n, hit), n, hit)  # onto the offset plane, exactly
+        if nact == MAX_CONSTRAINTS:
+            break  # pinned in a corner: stay at the crossing
+        nx[nact], ny[nact], nz[nact], d[nact], tri[nact] = n[0], n[1], n[2], offset, i
+        nact += 1
+        target, nact = _subgoal(goal, nx, ny, nz, d, tri, nact, p)
+    for c in range(nact):
+        constraints[c, 0], constraints[c, 1], constraints[c, 2] = nx[c], ny[c], nz[c]
+        constraints[c, 3], constraints[c, 4] = d[c], tri[c]
+    return p, nact
