@@ -36,3 +36,25 @@ class UnreachableError(OmniError):
         self.reason = reason
         x, y, z = self.point
         super().__init__(f"point ({x:.6g}, {y:.6g}, {z:.6g}) m is unreachable: {reason}")
+
+
+class SceneError(OmniError):
+    """A scene file is malformed: names the file, the object, the dotted field and why.
+
+    ``obj`` is the object's name, or its 1-based position among the ``[[object]]`` tables (an int)
+    when it has no usable name; ``item`` says what kind of table it is ("object" or "effect").
+    """
+
+    exit_code = 5
+
+    def __init__(self, source: str, obj: str | int | None, field: str | None, reason: str, *, item: str = "object"):
+        self.source = source
+        self.obj = obj
+        self.field = field
+        self.reason = reason
+        parts = [source]
+        if obj is not None:
+            parts.append(f"{item} #{obj}" if isinstance(obj, int) else f"{item} {obj!r}")
+        if field:
+            parts.append(f"field {field!r}")
+        super().__init__(": ".join([*parts, reason]))

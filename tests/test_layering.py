@@ -6,49 +6,60 @@ from .conftest import ROOT
 
 PKG = ROOT / "omni_server"
 #: Modules of the core: pure kernels and the constants and errors they use.
-CORE = {"kinematics", "tolerances", "errors", "rendering"}
+CORE = {"kinematics", "tolerances", "errors", "faults", "rendering"}
 ALLOWED_EXTERNAL = {"numpy", "numba", "math", "__future__", "dataclasses", "typing"}
 
 
-def violations(path):
-    """The imports of one core file that reach outside numpy, numba, math and the core."""
+def violations(path, package=("omni_server",)):
+    """The imports of one core file that reach outside numpy, numba, math and the core.
+
+    ``package`` is the file's package, e.g. ("omni_server", "rendering"), to resolve relative imports.
+    """
     found = []
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             names = [(a.name, 0) for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            names = [(node.module or "", node.level)]
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names = [(node.module, node.level)]
+        elif isinstance(node, ast.ImportFrom):  # `from . import a, b` imports modules a and b
+            names = [(a.name, node.level) for a in node.names]
         else:
             continue
         for module, level in names:
-            parts = module.split(".")
-            if level == 0 and parts[0] == "omni_server":
-                ok = len(parts) > 1 and parts[1] in CORE
-            elif level > 0:
-                ok = module == "" or parts[0] in CORE
+            parts = module.split(".") if module else []
+            if level > 0:
+                parts = list(package[: len(package) - level + 1]) + parts
+            if parts and parts[0] == "omni_server":
+                ok = len(parts) == 1 or parts[1] in CORE
             else:
-                ok = parts[0] in ALLOWED_EXTERNAL
+                ok = bool(parts) and parts[0] in ALLOWED_EXTERNAL
             if not ok:
                 found.append(("." * level) + module)
     return found
 
 
 def core_files():
+    """(path, package) of every core module."""
     for name in CORE:
         if (PKG / f"{name}.py").exists():
-            yield PKG / f"{name}.py"
+            yield PKG / f"{name}.py", ("omni_server",)
         if (PKG / name).is_dir():
-            yield from (PKG / name).rglob("*.py")
+            for f in (PKG / name).rglob("*.py"):
+                yield f, ("omni_server", *f.relative_to(PKG).parent.parts)
 
 
 def test_core_imports_only_numpy_numba_math_and_the_core():
     files = list(core_files())
-    assert PKG / "kinematics.py" in files
-    for path in files:
-        assert violations(path) == [], path
+    assert (PKG / "kinematics.py", ("omni_server",)) in files
+    assert any(p.parent.name == "rendering" for p, _ in files)
+    for path, package in files:
+        assert violations(path, package) == [], path
 
 
 def test_the_checker_catches_shell_imports(tmp_path):
-    bad = tmp_path / "k.py"
-    bad.write_text("from .config import load_config\nimport zenoh\nfrom omni_server.drivers import sim\nfrom . import tolerances\n")
-    assert violations(bad) == [".config", "zenoh", "omni_server.drivers"]
+    top = tmp_path / "k.py"
+    top.write_text("from .config import load_config\nimport zenoh\nfrom omni_server.drivers import sim\nfrom . import tolerances\n")
+    assert violations(top) == [".config", "zenoh", "omni_server.drivers"]
+    nested = tmp_path / "r.py"
+    nested.write_text("from ..scene import query\nfrom .geometry import dot\nfrom .. import faults, config\nfrom ..servo.loop import run_loop\n")
+    assert violations(nested, ("omni_server", "rendering")) == ["..scene", "..config", "..servo.loop"]

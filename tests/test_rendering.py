@@ -38,7 +38,7 @@ class World:
         for i, e in enumerate(effects):
             self.effects[i] = e
         self.n_effects = len(effects)
-        self.center, self.radius = np.zeros(3), 10.0
+        self.cover = np.array([0.0, 0, 0, 0, 0, 0, 10.0])
 
     def start(self, tip):
         self.state = rf.new_state(np.asarray(tip, float))
@@ -46,7 +46,7 @@ class World:
     def tick(self, tip, vel=(0.0, 0.0, 0.0)):
         out = np.empty(rf.N_OUT)
         rf.render(np.asarray(tip, float), np.asarray(vel, float), self.tris, self.normals, self.tri_obj, self.two_sided,
-                  len(self.tris), self.center, self.radius, self.materials, self.effects, self.n_effects, self.state, out)  # fmt: skip
+                  len(self.tris), self.cover, self.materials, self.effects, self.n_effects, self.state, out)  # fmt: skip
         return out
 
 
@@ -297,7 +297,7 @@ def test_viscous_region_spring_anchor_and_magnet():
 
 def test_leaving_the_covered_region_fails_safe():
     w = World([box([0.06, 0.06, 0.06])])
-    w.center, w.radius = np.array([0.0, 0.03, 0.0]), 0.02
+    w.cover = np.array([0.0, 0.03, 0.0, 0.0, 0.03, 0.0, 0.02])  # a sphere: both ends at one point
     w.start([0.0, 0.04, 0.0])
     w.tick([0.0, 0.025, 0.0])
     held = w.state[:3].copy()

@@ -5,6 +5,9 @@ Each tick it moves from where it was toward the tip (the goal). Every surface it
 becomes a constraint plane, offset by ``SKIN`` to the proxy's side; the next subgoal is the point
 nearest the goal on the active planes. Constraints the goal no longer presses on are released, so
 the proxy slides off convex edges and settles into concave edges (two planes) and corners (three).
+
+The local triangles are complete only inside the cover capsule, so no move leaves it: a subgoal
+outside is cut at the cover's boundary and the proxy waits there for the next refresh.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .geometry import axpy, dot, first_crossing, project_on_planes, sub, vec
+from .geometry import axpy, distance_to_segment, dot, first_crossing, project_on_planes, sub, vec
 
 #: The proxy rests this far (m) on the free side of a surface, so it never starts a segment on one.
 #: It adds at most stiffness x SKIN (< 1e-9 N for stiffness < 1000 N/m) to the force.
@@ -55,8 +58,26 @@ def _subgoal(goal, nx, ny, nz, d, tri, nact, fallback):
 
 
 @njit(cache=True, nogil=True)
-def solve_proxy(proxy, goal, tris, normals, two_sided, count, constraints):
-    """Move the proxy toward the goal without crossing any of the ``count`` local triangles.
+def clip_to_cover(p, target, a, b, r):
+    """The point farthest along p -> target that is still within r of segment a-b (p is within).
+    Returns (point, clipped)."""
+    if distance_to_segment(target, a, b) <= r:
+        return target, False
+    lo, hi = 0.0, 1.0  # the distance is convex along the segment: bisect its boundary
+    d = sub(target, p)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if distance_to_segment(axpy(mid, d, p), a, b) <= r:
+            lo = mid
+        else:
+            hi = mid
+    return axpy(lo, d, p), True
+
+
+@njit(cache=True, nogil=True)
+def solve_proxy(proxy, goal, tris, normals, two_sided, count, cover_a, cover_b, cover_r, constraints):
+    """Move the proxy toward the goal without crossing any of the ``count`` local triangles and
+    without leaving the cover capsule (cover_a, cover_b 3-tuples, cover_r m), in which both start.
 
     proxy, goal: 3-tuples (m). constraints: (MAX_CONSTRAINTS, 5) float64 output, one active
     plane per row: unit normal toward the free side (3), offset d with n . x = d (m), triangle index.
@@ -68,10 +89,11 @@ def solve_proxy(proxy, goal, tris, normals, two_sided, count, constraints):
     target = goal
     nact = 0
     for _ in range(MAX_ITERATIONS):
+        target, clipped = clip_to_cover(p, target, cover_a, cover_b, cover_r)
         i, t, side = first_crossing(p, target, tris, normals, two_sided, count)
         if i < 0:
             p = target
-            if nact > 0 and first_crossing(p, goal, tris, normals, two_sided, count)[0] < 0:
+            if not clipped and nact > 0 and first_crossing(p, goal, tris, normals, two_sided, count)[0] < 0:
                 p, nact = goal, 0  # the goal is free again: every constraint releases
             break
         n = (side * normals[i, 0], side * normals[i, 1], side * normals[i, 2])

@@ -1,0 +1,171 @@
+"""Scene files (TOML) -> ``Scene``: checked objects, the kernels' arrays and one FCL model per object.
+
+The format is documented in ``scenes/default.toml`` and ``schema.py``. Every problem raises a
+``SceneError`` naming the file, the object and the dotted field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import fcl
+import numpy as np
+import trimesh
+
+from ..config import DeviceConfig
+from ..errors import SceneError
+from ..rendering import layout
+from . import schema
+from .geometry import edge_cross, world_mesh
+from .schema import Effect, Material
+
+TOP_LEVEL = ("scene", "object", "effect")
+
+
+@dataclass(frozen=True, eq=False)
+class SceneObject:
+    """One object: its world-frame mesh (m) and material; ``closed`` if it bounds a solid."""
+
+    name: str
+    kind: str
+    mesh: trimesh.Trimesh
+    material: Material
+    closed: bool
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A loaded scene. The arrays follow ``rendering.layout`` and are read-only.
+
+    Object i owns ``tris[tri_offset[i]:tri_offset[i + 1]]``, in the same order as the triangles of
+    ``fcl_objects[i]``, so FCL's triangle index b for object i is row ``tri_offset[i] + b``.
+    """
+
+    source: str
+    name: str
+    description: str
+    text: str
+    objects: list[SceneObject]
+    effects: list[Effect]
+    waypoints: np.ndarray | None  # (K, 3) m, a path for scripted operators
+    tris: np.ndarray  # (T, 3, 3) float64 m
+    normals: np.ndarray  # (T, 3) float64 unit
+    tri_obj: np.ndarray  # (T,) int32
+    two_sided: np.ndarray  # (T,) bool
+    tri_offset: np.ndarray  # (n_obj + 1,) int64
+    materials: np.ndarray  # (n_obj, N_MATERIAL) float64
+    effects_array: np.ndarray  # (E, N_EFFECT) float64
+    bounds: np.ndarray  # (2, 3) m, min and max corner of the non-plane objects
+    fcl_objects: list  # fcl.CollisionObject per object, world-frame vertices
+
+    def summary(self) -> dict:
+        """JSON-serialisable description: names, kinds and triangle counts."""
+        return {
+            "name": self.name,
+            "source": self.source,
+            "description": self.description,
+            "objects": [
+                {"name": o.name, "kind": o.kind, "triangles": int(len(o.mesh.faces)), "closed": o.closed}
+                for o in self.objects
+            ],
+            "triangles": int(len(self.tris)),
+            "effects": len(self.effects),
+        }
+
+
+def load_scene(path: str | Path, device: DeviceConfig | None = None) -> Scene:
+    """Read a scene file; mesh paths are relative to its folder."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(str(path), None, None, "scene file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneError(str(path), None, None, f"cannot read: {e}") from None
+    return load_scene_text(text, str(path), path.parent, device)
+
+
+def load_scene_text(text: str, source: str, base_dir: Path, device: DeviceConfig | None = None) -> Scene:
+    """Build a scene from TOML ``text``; ``source`` names it in errors, ``base_dir`` anchors mesh paths."""
+    device = device or DeviceConfig()
+    fail = schema.failer(source)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(source, None, None, f"not valid TOML: {e}") from None
+    for key in doc:
+        if key not in TOP_LEVEL:
+            raise fail(key, f"unknown key (expected one of: {', '.join(TOP_LEVEL)})")
+    head = schema.read(doc.get("scene", {}), schema.SCENE, fail, {}, "scene.")
+    limits = {} if head["allow_unsafe_stiffness"] else {"max_stiffness": device.max_stiffness}
+    tables = {key: doc.get(key, []) for key in ("object", "effect")}
+    for key, items in tables.items():
+        if not isinstance(items, list):
+            raise fail(key, f"must be an array of tables ([[{key}]])")
+    if not tables["object"]:
+        raise fail("object", "no objects: a scene needs at least one [[object]]")
+    specs = [schema.read_object(t, i, source, limits) for i, t in enumerate(tables["object"], 1)]
+    effects = [schema.read_effect(t, i, source, limits) for i, t in enumerate(tables["effect"], 1)]
+
+    index = {}
+    for i, s in enumerate(specs):
+        if s.name in index:
+            raise SceneError(source, s.name, "name", f"duplicate object name (also object #{index[s.name] + 1})")
+        index[s.name] = i
+    rows = []
+    for i, e in enumerate(effects, 1):
+        if e.object is not None and e.object not in index:
+            raise SceneError(source, i, "object", f"unknown object {e.object!r} (objects: {', '.join(index)})", item="effect")
+        rows.append(e.row(index.get(e.object, -1)))
+
+    objects = []
+    for s in specs:
+        mesh, closed = world_mesh(s, base_dir, schema.failer(source, s.name))
+        objects.append(SceneObject(s.name, s.kind, mesh, s.material, closed))
+    return Scene(
+        source=source,
+        name=head["name"] or Path(source).stem,
+        description=head["description"],
+        text=text,
+        objects=objects,
+        effects=effects,
+        waypoints=None if head["waypoints"] is None else _frozen(head["waypoints"]),
+        fcl_objects=[_fcl_object(o.mesh) for o in objects],
+        **_arrays(objects, rows),
+    )
+
+
+def _frozen(a: np.ndarray, dtype=np.float64) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=dtype)
+    a.setflags(write=False)
+    return a
+
+
+def _arrays(objects: list[SceneObject], effect_rows: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """The ``rendering.layout`` arrays of the objects, in object order and each mesh's face order."""
+    tris = np.concatenate([o.mesh.vertices[o.mesh.faces] for o in objects])
+    n = edge_cross(tris)
+    counts = [len(o.mesh.faces) for o in objects]
+    solids = [o.mesh.vertices for o in objects if o.kind != "plane"] or [tris.reshape(-1, 3)]
+    lo, hi = np.vstack(solids).min(axis=0), np.vstack(solids).max(axis=0)
+    return {
+        "tris": _frozen(tris),
+        "normals": _frozen(n / np.linalg.norm(n, axis=1, keepdims=True)),
+        "tri_obj": _frozen(np.repeat(np.arange(len(objects)), counts), np.int32),
+        "two_sided": _frozen(np.repeat([not o.closed for o in objects], counts), np.bool_),
+        "tri_offset": _frozen(np.concatenate([[0], np.cumsum(counts)]), np.int64),
+        "materials": _frozen([o.material.row() for o in objects]),
+        "effects_array": _frozen(np.reshape(effect_rows, (len(effect_rows), layout.N_EFFECT))),
+        "bounds": _frozen([lo, hi]),
+    }
+
+
+def _fcl_object(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
+    """A BVH of the world-frame mesh, its triangles in the mesh's face order."""
+    model = fcl.BVHModel()
+    model.beginModel(len(mesh.vertices), len(mesh.faces))
+    model.addSubModel(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32))
+    model.endModel()
+    return fcl.CollisionObject(model, fcl.Transform())

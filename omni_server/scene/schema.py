@@ -1,0 +1,305 @@
+"""The scene TOML schema: one table of fields per kind of table, and the checker that reads them.
+
+Each field is a parser (raw TOML value -> checked value, or ``Invalid``), a default (or
+``REQUIRED``) and optionally the name of the ``DeviceConfig`` limit it must respect unless the
+scene sets ``allow_unsafe_stiffness``. ``read`` applies a schema to a table and turns every
+problem into a ``SceneError`` naming the file, the object and the dotted field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import partial
+from typing import Any, Callable
+
+import numpy as np
+from trimesh import transformations as tf
+
+from ..errors import SceneError
+from ..rendering import layout
+
+REQUIRED = object()
+
+
+class Invalid(ValueError):
+    """A value breaks its field's rule; the message is the reason."""
+
+
+@dataclass(frozen=True)
+class Field:
+    parse: Callable[[Any], Any]
+    default: Any = REQUIRED
+    limit: str | None = None  # DeviceConfig attribute bounding the value (unless allow_unsafe_stiffness)
+
+
+# --- parsers ---------------------------------------------------------------------------------
+
+
+def number(*, gt: float | None = None, ge: float | None = None) -> Callable[[Any], float]:
+    def parse(v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise Invalid(f"must be a number, got {v!r}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise Invalid(f"must be finite, got {v!r}")
+        if gt is not None and not v > gt:
+            raise Invalid(f"must be greater than {gt:g}, got {v:g}")
+        if ge is not None and not v >= ge:
+            raise Invalid(f"must be at least {ge:g}, got {v:g}")
+        return v
+
+    return parse
+
+
+def vector(n: int, **bounds) -> Callable[[Any], np.ndarray]:
+    item = number(**bounds)
+
+    def parse(v):
+        if not isinstance(v, list) or len(v) != n:
+            raise Invalid(f"must be a list of {n} numbers, got {v!r}")
+        return np.array([item(x) for x in v])
+
+    return parse
+
+
+def instance(kind: type, words: str) -> Callable[[Any], Any]:
+    """A parser accepting values of ``kind`` only; ``words`` names them in the reason."""
+
+    def parse(v):
+        if not isinstance(v, kind):
+            raise Invalid(f"must be {words}, got {v!r}")
+        return v
+
+    return parse
+
+
+string = instance(str, "a string")
+table = instance(dict, "a table")
+flag = instance(bool, "true or false")
+
+
+def text(v) -> str:
+    if not string(v):
+        raise Invalid("must not be empty")
+    return v
+
+
+def type_of(*options: str) -> Callable[[Any], str]:
+    def parse(v):
+        if v not in options:
+            raise Invalid(f"unknown type {v!r} (expected one of: {', '.join(options)})")
+        return v
+
+    return parse
+
+
+_positive3 = vector(3, gt=0.0)
+
+
+def scale(v) -> np.ndarray:
+    """A number or [sx, sy, sz], all > 0 -> (3,)."""
+    return _positive3(v if isinstance(v, list) else [v] * 3)
+
+
+def quaternion(v) -> np.ndarray:
+    """[w, x, y, z] -> unit quaternion (4,)."""
+    q = vector(4)(v)
+    norm = np.linalg.norm(q)
+    if norm == 0.0:
+        raise Invalid("must not be the zero quaternion")
+    return q / norm
+
+
+def points(v) -> np.ndarray:
+    """A non-empty list of [x, y, z] (m) -> (K, 3)."""
+    if not isinstance(v, list) or not v:
+        raise Invalid(f"must be a non-empty list of [x, y, z] points, got {v!r}")
+    return np.array([vector(3)(p) for p in v])
+
+
+# --- schemas ---------------------------------------------------------------------------------
+
+SCENE = {
+    "name": Field(text, None),
+    "description": Field(string, ""),
+    "allow_unsafe_stiffness": Field(flag, False),
+    "waypoints": Field(points, None),
+}
+
+SHAPES = {
+    "mesh": {"mesh": Field(text)},
+    "box": {"size": Field(vector(3, gt=0.0))},
+    "sphere": {"radius": Field(number(gt=0.0))},
+    "cylinder": {"radius": Field(number(gt=0.0)), "height": Field(number(gt=0.0))},
+    "plane": {},
+}
+
+OBJECT = {
+    "name": Field(text),
+    "type": Field(type_of(*SHAPES)),
+    "position": Field(vector(3), np.zeros(3)),
+    "rpy": Field(vector(3), None),
+    "quaternion": Field(quaternion, None),
+    "scale": Field(scale, np.ones(3)),
+    "material": Field(table, {}),  # read with MATERIAL
+}
+
+MATERIAL = {
+    "stiffness": Field(number(gt=0.0), 400.0, "max_stiffness"),
+    "damping": Field(number(ge=0.0), 0.5),
+    "static_friction": Field(number(ge=0.0), 0.0),
+    "dynamic_friction": Field(number(ge=0.0), 0.0),
+}
+
+EFFECTS = {
+    "viscous": {"center": Field(vector(3)), "radius": Field(number(gt=0.0)), "damping": Field(number(ge=0.0))},
+    "spring": {
+        "center": Field(vector(3)),
+        "radius": Field(number(ge=0.0), 0.0),
+        "stiffness": Field(number(gt=0.0), limit="max_stiffness"),
+    },
+    "magnet": {
+        "object": Field(text),
+        "radius": Field(number(gt=0.0)),
+        "stiffness": Field(number(gt=0.0), limit="max_stiffness"),
+    },
+}
+
+EFFECT = {"type": Field(type_of(*EFFECTS)), "max_force": Field(number(gt=0.0))}
+
+EFFECT_CODES = {"viscous": layout.EFFECT_VISCOUS, "spring": layout.EFFECT_SPRING, "magnet": layout.EFFECT_MAGNET}
+
+
+# --- checked tables --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Material:
+    """Contact material: stiffness N/m, damping N s/m, friction coefficients."""
+
+    stiffness: float = 400.0
+    damping: float = 0.5
+    static_friction: float = 0.0
+    dynamic_friction: float = 0.0
+
+    def row(self) -> np.ndarray:
+        """(N_MATERIAL,) in the column order of ``rendering.layout``."""
+        r = np.empty(layout.N_MATERIAL)
+        r[layout.MAT_STIFFNESS] = self.stiffness
+        r[layout.MAT_DAMPING] = self.damping
+        r[layout.MAT_STATIC_FRICTION] = self.static_friction
+        r[layout.MAT_DYNAMIC_FRICTION] = self.dynamic_friction
+        return r
+
+
+@dataclass(frozen=True, eq=False)
+class Effect:
+    """A force field of the scene (m, N, N/m, N s/m); fields a kind does not use are None."""
+
+    kind: str
+    max_force: float
+    radius: float
+    center: np.ndarray | None = None
+    damping: float | None = None
+    stiffness: float | None = None
+    object: str | None = None
+
+    def row(self, object_index: int) -> np.ndarray:
+        """(N_EFFECT,) in the column order of ``rendering.layout``; ``object_index`` -1 when unused."""
+        r = np.zeros(layout.N_EFFECT)
+        r[layout.EFFECT_TYPE] = EFFECT_CODES[self.kind]
+        if self.center is not None:
+            r[layout.EFFECT_CX : layout.EFFECT_CZ + 1] = self.center
+        r[layout.EFFECT_RADIUS] = self.radius
+        r[layout.EFFECT_GAIN] = self.damping if self.kind == "viscous" else self.stiffness
+        r[layout.EFFECT_MAX_FORCE] = self.max_force
+        r[layout.EFFECT_OBJECT] = object_index
+        return r
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectSpec:
+    """A checked ``[[object]]`` table: pose (m, rotation matrix), per-axis scale, shape fields."""
+
+    name: str
+    kind: str
+    position: np.ndarray  # (3,) m
+    rotation: np.ndarray  # (3, 3)
+    scale: np.ndarray  # (3,)
+    shape: dict  # the SHAPES fields of its kind: size, radius, height or mesh
+    material: Material
+
+
+Fail = Callable[[str | None, str], SceneError]
+
+
+def failer(source: str, obj: str | int | None = None, item: str = "object") -> Fail:
+    """fail(field, reason) -> the SceneError for that place (to raise)."""
+    return partial(SceneError, source, obj, item=item)
+
+
+def value(table: dict, key: str, field: Field, fail: Fail, limits: dict, prefix: str = ""):
+    """One checked field of ``table`` (its default when absent)."""
+    if key not in table:
+        if field.default is REQUIRED:
+            raise fail(prefix + key, "required")
+        return field.default
+    try:
+        v = field.parse(table[key])
+    except Invalid as e:
+        raise fail(prefix + key, str(e)) from None
+    if field.limit in limits and v > limits[field.limit]:
+        raise fail(
+            prefix + key,
+            f"{v:g} exceeds the device's {field.limit} {limits[field.limit]:g} "
+            "(set [scene] allow_unsafe_stiffness = true to allow it)",
+        )
+    return v
+
+
+def read(table, schema: dict[str, Field], fail: Fail, limits: dict, prefix: str = "") -> dict:
+    """All fields of ``schema`` from ``table``; unknown keys are errors. ``limits``: name -> bound."""
+    if not isinstance(table, dict):
+        raise fail(prefix.rstrip(".") or None, f"must be a table, got {type(table).__name__}")
+    for key in table:
+        if key not in schema:
+            raise fail(prefix + key, f"unknown key (expected one of: {', '.join(schema)})")
+    return {key: value(table, key, f, fail, limits, prefix) for key, f in schema.items()}
+
+
+def read_typed(table, common: dict, kinds: dict, fail: Fail, limits: dict) -> tuple[str, dict]:
+    """(type, fields) of a table whose ``type`` decides which fields of ``kinds`` join ``common``."""
+    if not isinstance(table, dict):
+        raise fail(None, f"must be a table, got {type(table).__name__}")
+    # Checked first: the other keys only make sense for a known type.
+    kind = value(table, "type", common["type"], fail, limits)
+    return kind, read(table, common | kinds[kind], fail, limits)
+
+
+def read_object(table, index: int, source: str, limits: dict) -> ObjectSpec:
+    """Check one ``[[object]]`` table; ``index`` is its 1-based position, used when it has no name."""
+    name = table.get("name") if isinstance(table, dict) else None
+    fail = failer(source, name if isinstance(name, str) and name else index)
+    kind, v = read_typed(table, OBJECT, SHAPES, fail, limits)
+    m = Material(**read(v["material"], MATERIAL, fail, limits, "material."))
+    if m.dynamic_friction > m.static_friction:
+        raise fail("material.dynamic_friction", f"{m.dynamic_friction:g} exceeds static_friction {m.static_friction:g}")
+    if v["rpy"] is not None and v["quaternion"] is not None:
+        raise fail("quaternion", "give either rpy or quaternion, not both")
+    if v["quaternion"] is not None:
+        rotation = tf.quaternion_matrix(v["quaternion"])[:3, :3]
+    elif v["rpy"] is not None:
+        rotation = tf.euler_matrix(*v["rpy"], "sxyz")[:3, :3]
+    else:
+        rotation = np.eye(3)
+    shape = {key: v[key] for key in SHAPES[kind]}
+    return ObjectSpec(v["name"], kind, v["position"], rotation, v["scale"], shape, m)
+
+
+def read_effect(table, index: int, source: str, limits: dict) -> Effect:
+    """Check one ``[[effect]]`` table; ``index`` is its 1-based position."""
+    fail = failer(source, index, "effect")
+    kind, v = read_typed(table, EFFECT, EFFECTS, fail, limits)
+    del v["type"]
+    return Effect(kind, **v)
