@@ -22,15 +22,10 @@ def default():
     return load_scene(ROOT / "scenes" / "default.toml")
 
 
-def within(scene, a, b, radius, samples=200):
-    """Reference: the triangles within radius of segment a-b, by trimesh's own point-triangle
-    geometry at many points along the segment (exact for a = b)."""
-    found = set()
-    for s in np.linspace(0.0, 1.0, samples if np.any(a != b) else 1):
-        p = a + s * (b - a)
-        cp = trimesh.triangles.closest_point(scene.tris, np.tile(p, (len(scene.tris), 1)))
-        found |= set(np.flatnonzero(np.linalg.norm(cp - p, axis=1) <= radius))
-    return found
+def within(scene, center, radius):
+    """Reference: every triangle whose nearest point is within radius, by trimesh's own geometry."""
+    cp = trimesh.triangles.closest_point(scene.tris, np.tile(center, (len(scene.tris), 1)))
+    return set(np.flatnonzero(np.linalg.norm(cp - center, axis=1) <= radius))
 
 
 @pytest.mark.parametrize("radius", [0.005, 0.02, 0.05])
@@ -38,19 +33,11 @@ def test_query_finds_exactly_the_triangles_in_reach(default, radius):
     q = LocalQuery(default, capacity=256)
     local = LocalGeometry(256)
     center = np.array([0.015, -0.028, -0.01])  # near the box's top edge, above the floor
-    n = q.fill(center, center, radius, local)
+    n = q.fill(center, radius, local)
     got = {int(np.flatnonzero(np.all(default.tris == t, axis=(1, 2)))[0]) for t in local.tris[:n]}
-    assert got == within(default, center, center, radius)
-    assert not local.truncated and local.cover[-1] == radius
-
-
-def test_capsule_query_covers_the_segment(default):
-    q, local = LocalQuery(default, capacity=256), LocalGeometry(256)
-    a, b = np.array([-0.03, -0.02, -0.01]), np.array([0.03, -0.035, -0.02])  # sweeps past the box
-    n = q.fill(a, b, 0.004, local)
-    got = {int(np.flatnonzero(np.all(default.tris == t, axis=(1, 2)))[0]) for t in local.tris[:n]}
-    assert got == within(default, a, b, 0.004)
-    np.testing.assert_array_equal(local.cover, [*a, *b, 0.004])
+    assert got == within(default, center, radius)
+    assert not local.truncated
+    np.testing.assert_array_equal(local.cover, [*center, radius])
 
 
 def test_dense_mesh_query_shrinks_to_capacity_and_stays_honest(rock):
@@ -58,10 +45,11 @@ def test_dense_mesh_query_shrinks_to_capacity_and_stays_honest(rock):
     local = LocalGeometry(256)
     top = rock.bounds[1]
     center = np.array([0.0, top[1] - 0.001, -0.02])
-    n = q.fill(center, center, 0.02, local)
+    n = q.fill(center, 0.02, local)
     assert local.truncated and 0 < n <= 256 and local.cover[-1] < 0.02
-    # Every triangle within the reported radius is there: the cover is honest.
-    assert len(within(rock, center, center, local.cover[-1])) == n
+    # Every triangle nearer than the reported radius is there: the cover is honest.
+    got = {int(np.flatnonzero(np.all(rock.tris == t, axis=(1, 2)))[0]) for t in local.tris[:n]}
+    assert got == within(rock, center, local.cover[-1] * (1 - 1e-12))
 
 
 def press_through(scene, path, capacity=256, margin=0.004):
@@ -71,7 +59,7 @@ def press_through(scene, path, capacity=256, margin=0.004):
     out = np.empty(rf.N_OUT)
     outs = []
     for tip in path:
-        q.fill(state[:3].copy(), tip, margin, local)
+        q.fill(state[:3].copy(), margin, local)
         rf.render(tip, np.zeros(3), local.tris, local.normals, local.tri_obj, local.two_sided, local.count,
                   local.cover, scene.materials, scene.effects_array, len(scene.effects_array), state, out)  # fmt: skip
         outs.append(out.copy())

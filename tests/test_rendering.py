@@ -38,7 +38,7 @@ class World:
         for i, e in enumerate(effects):
             self.effects[i] = e
         self.n_effects = len(effects)
-        self.cover = np.array([0.0, 0, 0, 0, 0, 0, 10.0])
+        self.cover = np.array([0.0, 0.0, 0.0, 10.0])
 
     def start(self, tip):
         self.state = rf.new_state(np.asarray(tip, float))
@@ -297,14 +297,21 @@ def test_viscous_region_spring_anchor_and_magnet():
 
 def test_leaving_the_covered_region_fails_safe():
     w = World([box([0.06, 0.06, 0.06])])
-    w.cover = np.array([0.0, 0.03, 0.0, 0.0, 0.03, 0.0, 0.02])  # a sphere: both ends at one point
+    w.cover = np.array([0.0, 0.04, 0.0, 0.02])
     w.start([0.0, 0.04, 0.0])
-    w.tick([0.0, 0.025, 0.0])
-    held = w.state[:3].copy()
-    out = w.tick([0.0, -0.01, 0.0])  # 40 mm from the centre: outside
-    assert int(out[rf.OUT_FLAGS]) & faults.GEOMETRY_EXHAUSTED
-    assert np.all(out[:3] == 0)
-    np.testing.assert_array_equal(w.state[:3], held)
+    # In contact, a tip beyond the cover is rendered: the proxy stays on the surface, inside it.
+    out = w.tick([0.0, 0.0, 0.0])
+    assert not int(out[rf.OUT_FLAGS]) & faults.GEOMETRY_EXHAUSTED
+    np.testing.assert_allclose(out[:3], [0.0, K * 0.03, 0.0], atol=1e-9)
+    # In free space, a tip the proxy cannot follow within the cover zeroes the force.
+    w.start([0.0, 0.05, 0.0])
+    out = w.tick([0.05, 0.05, 0.0])
+    assert int(out[rf.OUT_FLAGS]) & faults.GEOMETRY_EXHAUSTED and np.all(out[:3] == 0)
+    np.testing.assert_array_equal(w.state[:3], [0.0, 0.05, 0.0])
+    # A proxy outside the cover (a stale or misplaced query) fails safe too.
+    w.start([0.0, 0.1, 0.0])
+    out = w.tick([0.0, 0.1, 0.0])
+    assert int(out[rf.OUT_FLAGS]) & faults.GEOMETRY_EXHAUSTED and np.all(out[:3] == 0)
 
 
 # --- safety -----------------------------------------------------------------------------------

@@ -139,7 +139,7 @@ def test_fcl_triangle_index_is_the_row_of_tris(name, shipped):
         for row in range(s.tri_offset[i], s.tri_offset[i + 1], 3):
             probe = fcl.CollisionObject(fcl.Sphere(1e-4), fcl.Transform(s.tris[row].mean(axis=0)))
             result = fcl.CollisionResult()
-            fcl.collide(probe, s.fcl_objects[i], request, result)
+            fcl.collide(probe, s.broadphase.objects[i], request, result)
             assert row in {s.tri_offset[i] + mesh_triangle(c) for c in result.contacts}, (o.name, row)
 
 

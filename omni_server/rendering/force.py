@@ -6,7 +6,7 @@ acts on the proxy (stick/slip): the tangential force is at most mu_s F_n while s
 mu_d F_n while sliding.
 
 Arrays (see ``layout.py``): local triangles ``tris, normals, tri_obj, two_sided`` with ``count``
-rows in use, complete within the capsule ``cover`` (layout.N_COVER,). ``state`` (N_STATE,) persists
+rows in use, complete within the sphere ``cover`` (layout.N_COVER,). ``state`` (N_STATE,) persists
 between ticks; ``out`` (N_OUT,) receives the result.
 """
 
@@ -16,10 +16,9 @@ import numpy as np
 from numba import njit
 
 from .. import faults
-from .geometry import axpy, closest_point_on_triangle, distance_to_segment, dot, first_crossing, norm, scale, sub, vec
+from .geometry import axpy, closest_point_on_triangle, dot, first_crossing, norm, scale, sub, vec
 from .layout import (
-    COVER_A,
-    COVER_B,
+    COVER_CENTER,
     COVER_RADIUS,
     EFFECT_CX,
     EFFECT_CY,
@@ -103,21 +102,24 @@ def effects_force(goal, vel, effects, n_effects, tris, tri_obj, count):
 def render(goal_arr, vel_arr, tris, normals, tri_obj, two_sided, count, cover, materials, effects, n_effects, state, out):
     """One tick. goal_arr: tip position (3,) m; vel_arr: tip velocity (3,) m/s.
 
-    Fails safe when the tip or the proxy is outside the covered capsule: zero force, the proxy
-    held where it was, and ``faults.GEOMETRY_EXHAUSTED`` in the flags.
+    Fails safe, with zero force and ``faults.GEOMETRY_EXHAUSTED``, when the proxy is outside the
+    cover, or when the cover keeps a free proxy from following the tip (the tip outran the scene
+    thread). In contact, a tip outside the cover is fine: the proxy stays on the surface inside it.
     """
     goal, vel = vec(goal_arr), vec(vel_arr)
     prev = (state[ST_PROXY], state[ST_PROXY + 1], state[ST_PROXY + 2])
     out[:] = 0.0
     out[OUT_OBJECT] = -1.0
-    a, b, r = (cover[COVER_A], cover[COVER_A + 1], cover[COVER_A + 2]), (cover[COVER_B], cover[COVER_B + 1], cover[COVER_B + 2]), cover[COVER_RADIUS]
-    if not (distance_to_segment(goal, a, b) <= r and distance_to_segment(prev, a, b) <= r):
+    c, r = (cover[COVER_CENTER], cover[COVER_CENTER + 1], cover[COVER_CENTER + 2]), cover[COVER_RADIUS]
+    constraints = np.empty((MAX_CONSTRAINTS, 5))
+    p, nact, clipped = prev, 0, True
+    if norm(sub(prev, c)) <= r:
+        p, nact, clipped = solve_proxy(prev, goal, tris, normals, two_sided, count, c, r, constraints)
+    if clipped and nact == 0:
         out[OUT_PROXY : OUT_PROXY + 3] = state[ST_PROXY : ST_PROXY + 3]
         out[OUT_FLAGS] = faults.GEOMETRY_EXHAUSTED
         state[ST_CONTACT] = 0.0
         return
-    constraints = np.empty((MAX_CONSTRAINTS, 5))
-    p, nact = solve_proxy(prev, goal, tris, normals, two_sided, count, a, b, r, constraints)
     f = (0.0, 0.0, 0.0)
     flags = 0
     if nact > 0:

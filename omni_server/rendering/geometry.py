@@ -57,15 +57,6 @@ def norm(a):
 
 
 @njit(cache=True, nogil=True)
-def distance_to_segment(p, a, b):
-    """Distance (m) from p to the segment a-b."""
-    ab, ap = sub(b, a), sub(p, a)
-    L2 = dot(ab, ab)
-    t = 0.0 if L2 == 0.0 else min(1.0, max(0.0, dot(ap, ab) / L2))
-    return norm(sub(ap, scale(ab, t)))
-
-
-@njit(cache=True, nogil=True)
 def inside_triangle(p, v0, v1, v2, n):
     """Whether p, on the plane of triangle (v0, v1, v2) with unit normal n, lies inside it (edges included)."""
     return (

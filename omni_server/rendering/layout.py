@@ -11,18 +11,16 @@ Triangles (global scene arrays, and the local subset handed to the kernel):
                                  primitives and planes block only from outside, so a tip that
                                  starts inside a solid can leave it.
 
-Cover: (N_COVER,) float64, the region the local triangles are complete in: a capsule, every
-point within COVER_RADIUS of the segment COVER_A-COVER_B (a sphere when A = B).
+Cover: (N_COVER,) float64, the sphere the local triangles are complete in, around the proxy.
 
 Materials: (n_objects, N_MATERIAL) float64, columns below.
 Effects:   (n_effects, N_EFFECT) float64, columns below; ``EFFECT_TYPE`` holds one of ``EFFECT_*``.
 """
 
 # Cover words.
-COVER_A = 0  # (3,) m
-COVER_B = 3  # (3,) m
-COVER_RADIUS = 6  # m
-N_COVER = 7
+COVER_CENTER = 0  # (3,) m
+COVER_RADIUS = 3  # m
+N_COVER = 4
 
 # Material columns.
 MAT_STIFFNESS = 0  # N/m

@@ -6,16 +6,20 @@ becomes a constraint plane, offset by ``SKIN`` to the proxy's side; the next sub
 nearest the goal on the active planes. Constraints the goal no longer presses on are released, so
 the proxy slides off convex edges and settles into concave edges (two planes) and corners (three).
 
-The local triangles are complete only inside the cover capsule, so no move leaves it: a subgoal
-outside is cut at the cover's boundary and the proxy waits there for the next refresh.
+The local triangles are complete only inside the cover, a sphere around where the proxy was at
+the last refresh, so no move leaves it: a move that would is cut at the sphere and reported. Along
+a segment that starts inside the sphere, every crossing inside it comes before any outside, so
+the first crossing found is the true first one whenever there is one inside.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
-from .geometry import axpy, distance_to_segment, dot, first_crossing, project_on_planes, sub, vec
+from .geometry import axpy, dot, first_crossing, norm, project_on_planes, sub, vec
 
 #: The proxy rests this far (m) on the free side of a surface, so it never starts a segment on one.
 #: It adds at most stiffness x SKIN (< 1e-9 N for stiffness < 1000 N/m) to the force.
@@ -58,48 +62,49 @@ def _subgoal(goal, nx, ny, nz, d, tri, nact, fallback):
 
 
 @njit(cache=True, nogil=True)
-def clip_to_cover(p, target, a, b, r):
-    """The point farthest along p -> target that is still within r of segment a-b (p is within).
+def clip_to_cover(p, target, c, r):
+    """The point farthest along p -> target still inside the sphere (c, r), p being inside.
     Returns (point, clipped)."""
-    if distance_to_segment(target, a, b) <= r:
-        return target, False
-    lo, hi = 0.0, 1.0  # the distance is convex along the segment: bisect its boundary
     d = sub(target, p)
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if distance_to_segment(axpy(mid, d, p), a, b) <= r:
-            lo = mid
-        else:
-            hi = mid
-    return axpy(lo, d, p), True
+    if norm(sub(target, c)) <= r:
+        return target, False
+    # Largest s in [0, 1] with |p + s d - c| = r.
+    pc = sub(p, c)
+    a2, b2, c2 = dot(d, d), dot(pc, d), dot(pc, pc) - r * r
+    s = (-b2 + math.sqrt(max(0.0, b2 * b2 - a2 * c2))) / a2
+    return axpy(min(1.0, max(0.0, s)), d, p), True
 
 
 @njit(cache=True, nogil=True)
-def solve_proxy(proxy, goal, tris, normals, two_sided, count, cover_a, cover_b, cover_r, constraints):
+def solve_proxy(proxy, goal, tris, normals, two_sided, count, cover_c, cover_r, constraints):
     """Move the proxy toward the goal without crossing any of the ``count`` local triangles and
-    without leaving the cover capsule (cover_a, cover_b 3-tuples, cover_r m), in which both start.
+    without leaving the cover sphere (cover_c 3-tuple, cover_r m), which holds the proxy.
 
     proxy, goal: 3-tuples (m). constraints: (MAX_CONSTRAINTS, 5) float64 output, one active
     plane per row: unit normal toward the free side (3), offset d with n . x = d (m), triangle index.
-    Returns (new proxy 3-tuple, number of active constraints).
+    Returns (new proxy 3-tuple, number of active constraints, whether the cover cut a move short).
     """
     nx, ny, nz, d = np.empty(4), np.empty(4), np.empty(4), np.empty(4)
     tri = np.empty(4, dtype=np.int64)
     p = proxy
     target = goal
     nact = 0
+    clipped = False
     for _ in range(MAX_ITERATIONS):
-        target, clipped = clip_to_cover(p, target, cover_a, cover_b, cover_r)
+        target, clipped = clip_to_cover(p, target, cover_c, cover_r)
         i, t, side = first_crossing(p, target, tris, normals, two_sided, count)
         if i < 0:
             p = target
-            if not clipped and nact > 0 and first_crossing(p, goal, tris, normals, two_sided, count)[0] < 0:
-                p, nact = goal, 0  # the goal is free again: every constraint releases
+            if not clipped and nact > 0:
+                free, clipped_free = clip_to_cover(p, goal, cover_c, cover_r)
+                if first_crossing(p, free, tris, normals, two_sided, count)[0] < 0:
+                    p, nact, clipped = free, 0, clipped_free  # the goal is free again: release all
             break
         n = (side * normals[i, 0], side * normals[i, 1], side * normals[i, 2])
         offset = dot(n, vec(tris[i, 0])) + SKIN
         hit = axpy(t, sub(target, p), p)
         p = axpy(offset - dot(n, hit), n, hit)  # onto the offset plane, exactly
+        clipped = False  # stopped by a surface, not by the cover
         if nact == MAX_CONSTRAINTS:
             break  # pinned in a corner: stay at the crossing
         nx[nact], ny[nact], nz[nact], d[nact], tri[nact] = n[0], n[1], n[2], offset, i
@@ -108,4 +113,4 @@ def solve_proxy(proxy, goal, tris, normals, two_sided, count, cover_a, cover_b, 
     for c in range(nact):
         constraints[c, 0], constraints[c, 1], constraints[c, 2] = nx[c], ny[c], nz[c]
         constraints[c, 3], constraints[c, 4] = d[c], tri[c]
-    return p, nact
+    return p, nact, clipped

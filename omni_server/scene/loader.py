@@ -10,7 +10,6 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-import fcl
 import numpy as np
 import trimesh
 
@@ -18,6 +17,7 @@ from ..config import DeviceConfig
 from ..errors import SceneError
 from ..rendering import layout
 from . import schema
+from .broadphase import Broadphase
 from .geometry import edge_cross, world_mesh
 from .schema import Effect, Material
 
@@ -40,7 +40,7 @@ class Scene:
     """A loaded scene. The arrays follow ``rendering.layout`` and are read-only.
 
     Object i owns ``tris[tri_offset[i]:tri_offset[i + 1]]``, in the same order as the triangles of
-    ``fcl_objects[i]``, so FCL's triangle index b for object i is row ``tri_offset[i] + b``.
+    ``broadphase.objects[i]``, so FCL's triangle index b for object i is row ``tri_offset[i] + b``.
     """
 
     source: str
@@ -58,7 +58,7 @@ class Scene:
     materials: np.ndarray  # (n_obj, N_MATERIAL) float64
     effects_array: np.ndarray  # (E, N_EFFECT) float64
     bounds: np.ndarray  # (2, 3) m, min and max corner of the non-plane objects
-    fcl_objects: list  # fcl.CollisionObject per object, world-frame vertices
+    broadphase: Broadphase  # FCL BVH and triangle clusters per object, for local queries
 
     def summary(self) -> dict:
         """JSON-serialisable description: names, kinds and triangle counts."""
@@ -124,6 +124,7 @@ def load_scene_text(text: str, source: str, base_dir: Path, device: DeviceConfig
     for s in specs:
         mesh, closed = world_mesh(s, base_dir, schema.failer(source, s.name))
         objects.append(SceneObject(s.name, s.kind, mesh, s.material, closed))
+    arrays = _arrays(objects, rows)
     return Scene(
         source=source,
         name=head["name"] or Path(source).stem,
@@ -132,8 +133,8 @@ def load_scene_text(text: str, source: str, base_dir: Path, device: DeviceConfig
         objects=objects,
         effects=effects,
         waypoints=None if head["waypoints"] is None else _frozen(head["waypoints"]),
-        fcl_objects=[_fcl_object(o.mesh) for o in objects],
-        **_arrays(objects, rows),
+        broadphase=Broadphase(arrays["tris"], arrays["tri_offset"]),
+        **arrays,
     )
 
 
@@ -160,12 +161,3 @@ def _arrays(objects: list[SceneObject], effect_rows: list[np.ndarray]) -> dict[s
         "effects_array": _frozen(np.reshape(effect_rows, (len(effect_rows), layout.N_EFFECT))),
         "bounds": _frozen([lo, hi]),
     }
-
-
-def _fcl_object(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
-    """A BVH of the world-frame mesh, its triangles in the mesh's face order."""
-    model = fcl.BVHModel()
-    model.beginModel(len(mesh.vertices), len(mesh.faces))
-    model.addSubModel(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32))
-    model.endModel()
-    return fcl.CollisionObject(model, fcl.Transform())

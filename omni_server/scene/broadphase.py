@@ -1,0 +1,109 @@
+"""Finding a scene's triangles near a point: FCL says which objects are within reach, a cluster
+scan in numba says exactly which of their triangles.
+
+Measured here, python-fcl's mesh narrowphase costs about 2 us per reported triangle (a Python
+contact object each), so asking it for the 64-256 triangles around the proxy on the 80k-triangle
+rock takes 0.2-1.4 ms, and its broadphase callback costs about 3 us per pair. So FCL answers the
+question it answers fast and well, "does the query sphere touch this object's BVH?" (one contact,
+a few us), and then each touched object's triangles, sorted along a Morton curve into clusters of
+``CLUSTER`` neighbours with their bounding boxes, are scanned box by box and filtered by exact
+point-triangle distance.
+"""
+
+from __future__ import annotations
+
+import fcl
+import numpy as np
+from numba import njit
+
+from ..rendering.geometry import closest_point_on_triangle, norm, sub, vec
+
+CLUSTER = 16
+
+
+def _morton(points: np.ndarray) -> np.ndarray:
+    """30-bit Morton codes of points (N, 3), for ordering neighbours together."""
+    lo = points.min(axis=0)
+    span = max(float(np.ptp(points, axis=0).max()), 1e-12)
+    q = ((points - lo) / span * 1023).astype(np.int64)
+
+    def spread(v):
+        v = v & 0x3FF
+        v = (v | (v << 16)) & 0x30000FF
+        v = (v | (v << 8)) & 0x300F00F
+        v = (v | (v << 4)) & 0x30C30C3
+        return (v | (v << 2)) & 0x9249249
+
+    return spread(q[:, 0]) | (spread(q[:, 1]) << 1) | (spread(q[:, 2]) << 2)
+
+
+@njit(cache=True, nogil=True)
+def _scan(center, radius, tris, lo, hi, members, first, last, out_idx, out_dist, n):
+    """Append to out_* the triangles of clusters first..last-1 within radius of center; returns the count."""
+    p = vec(center)
+    for c in range(first, last):
+        if (p[0] + radius < lo[c, 0] or p[0] - radius > hi[c, 0] or p[1] + radius < lo[c, 1]
+                or p[1] - radius > hi[c, 1] or p[2] + radius < lo[c, 2] or p[2] - radius > hi[c, 2]):  # fmt: skip
+            continue
+        for k in range(members.shape[1]):
+            t = members[c, k]
+            if t < 0:
+                break
+            d = norm(sub(closest_point_on_triangle(p, vec(tris[t, 0]), vec(tris[t, 1]), vec(tris[t, 2])), p))
+            if d <= radius:
+                out_idx[n], out_dist[n] = t, d
+                n += 1
+    return n
+
+
+def _bvh(tris: np.ndarray) -> fcl.CollisionObject:
+    model = fcl.BVHModel()
+    verts = tris.reshape(-1, 3)
+    model.beginModel(len(verts), len(tris))
+    model.addSubModel(verts, np.arange(len(verts)).reshape(-1, 3))
+    model.endModel()
+    return fcl.CollisionObject(model, fcl.Transform())
+
+
+class Broadphase:
+    """Per object: an FCL BVH and Morton-ordered triangle clusters of ``tris`` (T, 3, 3) m."""
+
+    def __init__(self, tris: np.ndarray, tri_offset: np.ndarray):
+        self.tris = tris
+        rows, lo, hi, self.first = [], [], [], [0]
+        self.objects = []
+        for a, b in zip(tri_offset[:-1], tri_offset[1:]):
+            self.objects.append(_bvh(tris[a:b]))
+            own = np.arange(a, b)[np.argsort(_morton(tris[a:b].mean(axis=1)), kind="stable")]
+            for k in range(0, len(own), CLUSTER):
+                chunk = own[k : k + CLUSTER]
+                v = tris[chunk].reshape(-1, 3)
+                lo.append(v.min(axis=0))
+                hi.append(v.max(axis=0))
+                rows.append(np.pad(chunk, (0, CLUSTER - len(chunk)), constant_values=-1))
+            self.first.append(len(rows))
+        self.members = np.array(rows, dtype=np.int64).reshape(-1, CLUSTER)
+        self.lo, self.hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+        self._obj_lo = np.array([self.lo[f:l].min(axis=0) for f, l in zip(self.first[:-1], self.first[1:])])
+        self._obj_hi = np.array([self.hi[f:l].max(axis=0) for f, l in zip(self.first[:-1], self.first[1:])])
+        self._request = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+        self._idx = np.empty(len(tris), dtype=np.int64)
+        self._dist = np.empty(len(tris))
+
+    def objects_near(self, center: np.ndarray, radius: float) -> list[int]:
+        """The objects whose surface FCL finds within ``radius`` of ``center``."""
+        boxed = np.all((self._obj_lo <= center + radius) & (self._obj_hi >= center - radius), axis=1)
+        probe = fcl.CollisionObject(fcl.Sphere(radius), fcl.Transform(center))
+        near = []
+        for i in np.flatnonzero(boxed):
+            result = fcl.CollisionResult()
+            if fcl.collide(probe, self.objects[i], self._request, result):
+                near.append(int(i))
+        return near
+
+    def near(self, center: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """(indices, distances (m)) of every triangle within ``radius`` of ``center``."""
+        n = 0
+        for i in self.objects_near(center, radius):
+            n = _scan(center, radius, self.tris, self.lo, self.hi, self.members, self.first[i], self.first[i + 1], self._idx, self._dist, n)
+        return self._idx[:n].copy(), self._dist[:n].copy()
