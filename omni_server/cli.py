@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+from pathlib import Path
 
 from . import __version__
 from .config import Config, load_config
@@ -44,6 +46,21 @@ def _cmd_workspace(config: Config, args) -> int:
     return 0
 
 
+def _cmd_run(config: Config, args) -> int:
+    from .server import Server
+
+    server = Server(config, config_dir=Path(args.config).resolve().parent if args.config else None)
+    summary = server.run(duration_s=args.duration, launched=args.launched)
+    print("loop stats: " + json.dumps(summary))
+    return 0
+
+
+def _run_overrides(args) -> list[str]:
+    """The run command's shorthands, as --set overrides (they win over --set)."""
+    pairs = {"scene": "scene.path", "driver": "driver.kind", "script": "driver.script", "operator": "driver.operator", "rate": "servo.rate_hz"}
+    return [f"{key}={json.dumps(getattr(args, name))}" for name, key in pairs.items() if getattr(args, name, None) is not None]
+
+
 def _cmd_bench(config: Config, args) -> int:
     from . import bench
 
@@ -65,6 +82,15 @@ def build_parser() -> argparse.ArgumentParser:
     ws.add_argument("--json", action="store_true", help="also print the summary as JSON")
     ws.set_defaults(handler=_cmd_workspace)
 
+    run = commands.add_parser("run", help="run the haptic server (default: the simulated device on scenes/default.toml)")
+    run.add_argument("--scene", help="scene TOML file (sets scene.path)")
+    run.add_argument("--driver", help="driver: sim or openhaptics (sets driver.kind)")
+    run.add_argument("--script", help="sim operator script: demo, idle, press, cylinder, labyrinth, file")
+    run.add_argument("--operator", help="sim operator: healthy or impaired")
+    run.add_argument("--rate", type=float, help="servo rate in Hz, 500 to 4000 (sets servo.rate_hz)")
+    run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    run.set_defaults(handler=_cmd_run)
+
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))
     be.set_defaults(handler=_cmd_bench)
@@ -75,9 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    launched = time.perf_counter()
     args = build_parser().parse_args(argv)
+    args.launched = launched
     try:
-        config = load_config(args.config, args.overrides)
+        config = load_config(args.config, [*args.overrides, *_run_overrides(args)])
         return args.handler(config, args)
     except OmniError as e:
         print(f"omni-server: error: {e}", file=sys.stderr)

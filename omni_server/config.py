@@ -80,10 +80,56 @@ class DeviceConfig:
 
 
 @dataclass(frozen=True)
+class ServoConfig:
+    """``[servo]``: the real-time loop."""
+
+    rate_hz: float = setting(1000.0, ge=500.0, le=4000.0, doc="servo rate (Hz)")
+    mode: str = setting("busy", choices=("busy", "sleep"), doc="busy-wait to each deadline, or sleep then spin")
+    spin_us: float = setting(200.0, ge=0.0, le=2000.0, doc="sleep mode: busy-wait this long before each deadline (us)")
+    ramp_in_s: float = setting(0.5, ge=0.0, le=10.0, doc="force ramp-in after start or a fault (s)")
+    ramp_out_s: float = setting(0.05, ge=0.0, le=1.0, doc="force ramp-out on shutdown (s)")
+    max_velocity: float = setting(1.5, gt=0.0, le=10.0, doc="software velocity limit: faster zeroes the force (m/s)")
+    velocity_filter_hz: float = setting(80.0, gt=0.0, le=2000.0, doc="cut-off of the joint velocity filter (Hz)")
+    overrun_streak: int = setting(5, ge=1, le=1000, doc="this many late ticks in a row zero the force")
+    stale_geometry_ms: float = setting(50.0, gt=0.0, le=1000.0, doc="local geometry older than this zeroes the force (ms)")
+    edge_timeout_ms: float = setting(2000.0, ge=0.0, le=60000.0, doc="edge thread silent this long zeroes the force; 0 off (ms)")
+    passivity: bool = setting(False, doc="time-domain passivity controller (Hannaford & Ryu 2002)")
+    ring_size: int = setting(1 << 16, ge=1024, le=1 << 24, doc="tick records held for the edge")
+    sched_fifo: bool = setting(False, doc="run the loop thread SCHED_FIFO (needs permission)")
+    cpu: int = setting(-1, ge=-1, le=1023, doc="pin the loop thread to this CPU; -1 leaves it free")
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """``[driver]``: which device to talk to, and the simulated operator."""
+
+    kind: str = setting("sim", doc="driver name: sim, openhaptics")
+    script: str = setting("demo", choices=("demo", "idle", "press", "cylinder", "labyrinth", "file"), doc="sim: the operator's script")
+    operator: str = setting("healthy", choices=("healthy", "impaired"), doc="sim: the operator's hand")
+    script_file: str = setting("", doc="sim: CSV of t, x, y, z for script = file")
+    press_force: float = setting(1.0, gt=0.0, le=3.3, doc="sim: force of the press script (N)")
+    hand_stiffness: float = setting(200.0, gt=0.0, le=2000.0, doc="sim: operator hand stiffness (N/m)")
+    hand_damping: float = setting(0.5, ge=0.0, le=50.0, doc="sim: operator hand damping (N s/m)")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """``[scene]``: what to touch, and how the local geometry is kept."""
+
+    path: str = setting("scenes/default.toml", doc="scene file; relative paths from the config file's folder, else the repo")
+    local_radius: float = setting(0.003, gt=0.0, le=0.5, doc="local geometry radius around the proxy (m); at least max_velocity / refresh_hz")
+    local_capacity: int = setting(256, ge=8, le=4096, doc="most triangles handed to the servo loop")
+    refresh_hz: float = setting(500.0, ge=20.0, le=5000.0, doc="scene thread refresh rate (Hz)")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one attribute per TOML table."""
 
     device: DeviceConfig = field(default_factory=DeviceConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
 
 
 # --------------------------------------------------------------------------------------------

@@ -320,6 +320,14 @@ def _adj_solve(m, b0, b1, b2, det):
 
 
 @njit(cache=True, nogil=True)
+def solve3(M, b):
+    """x with M x = b for a nonsingular 3x3 M (adjugate over determinant, as eq. 17)."""
+    m = (M[0, 0], M[0, 1], M[0, 2], M[1, 0], M[1, 1], M[1, 2], M[2, 0], M[2, 1], M[2, 2])
+    det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6])
+    return _adj_solve(m, b[0], b[1], b[2], det)
+
+
+@njit(cache=True, nogil=True)
 def _joint_velocity_batch(Q, Xd, p, w0, lam_max, Qd, damped):
     """Eqs. 16-17 (qdot = adj(J) xdot / det J); damped least squares where |det J| < w0."""
     for i in range(Q.shape[0]):
@@ -332,15 +340,12 @@ def _joint_velocity_batch(Q, Xd, p, w0, lam_max, Qd, damped):
             continue
         # qdot = J^T (J J^T + lam^2 I)^-1 xdot, lam growing as the manipulability falls.
         lam2 = (lam_max * (1.0 - w / w0)) ** 2
-        m = [0.0] * 9
+        M = np.empty((3, 3))
         for r in range(3):
             for c in range(3):
-                m[3 * r + c] = j[3 * r] * j[3 * c] + j[3 * r + 1] * j[3 * c + 1] + j[3 * r + 2] * j[3 * c + 2]
-            m[4 * r] += lam2
-        det_m = (
-            m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6])
-        )
-        y = _adj_solve(m, Xd[i, 0], Xd[i, 1], Xd[i, 2], det_m)
+                M[r, c] = j[3 * r] * j[3 * c] + j[3 * r + 1] * j[3 * c + 1] + j[3 * r + 2] * j[3 * c + 2]
+            M[r, r] += lam2
+        y = solve3(M, Xd[i])
         for c in range(3):
             Qd[i, c] = j[c] * y[0] + j[3 + c] * y[1] + j[6 + c] * y[2]
 

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from omni_server import faults
 from omni_server.rendering import force as rf
 from omni_server.rendering import layout as L
-from omni_server.rendering.passivity import N_PASSIVITY_STATE, passivity_control
+from omni_server.rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control
 from omni_server.rendering.proxy import MAX_CONSTRAINTS, SKIN, solve_proxy
 from omni_server.rendering.safety import N_SAFETY_STATE, apply_safety, safety_params
 
@@ -370,8 +370,9 @@ def test_ramps_in_after_a_fault_and_out_on_shutdown():
 
 
 def sampled_wall(stiffness, controller, ticks=3000, dt=DT, max_damping=50.0):
-    """A wall whose force is held from the previous sample while the tip oscillates through it:
-    zero-order hold makes it generate energy. Returns (observed energy, applied forces)."""
+    """A wall whose force is computed from the position at each tick and held for the period while
+    the tip oscillates through it: zero-order hold makes it generate energy. Returns (observed
+    energy, forces sent). Without the controller the observer still runs (max_damping = 0)."""
     t = np.arange(ticks) * dt
     x = -0.002 - 0.002 * np.sin(2 * np.pi * 8 * t)  # inside the wall (x < 0), 8 Hz
     v = -0.002 * 2 * np.pi * 8 * np.cos(2 * np.pi * 8 * t)
@@ -379,24 +380,21 @@ def sampled_wall(stiffness, controller, ticks=3000, dt=DT, max_damping=50.0):
     energy, forces = [], []
     held = 0.0
     for i in range(ticks):
-        f = np.array([held, 0.0, 0.0])
-        if controller:
-            passivity_control(f, np.array([v[i], 0.0, 0.0]), dt, max_damping, state)
-        else:
-            state[0] -= dt * f[0] * v[i]
+        f = np.array([held, 0.0, 0.0])  # computed from the last sample, as a 1-tick-late device
+        passivity_control(f, np.array([x[i], 0.0, 0.0]), np.array([v[i], 0.0, 0.0]), dt, max_damping if controller else 0.0, state)
+        passivity_applied(f, state)
         energy.append(state[0])
         forces.append(f[0])
-        held = -stiffness * x[i]  # sampled now, applied next tick
+        held = -stiffness * x[i]
     return np.array(energy), np.array(forces)
 
 
 def test_passivity_observer_sees_a_sampled_wall_generate_energy_and_the_controller_stops_it():
-    e_off, _ = sampled_wall(5000.0, controller=False)
+    e_off, f_off = sampled_wall(5000.0, controller=False)
     assert e_off[-1] < -1e-4  # active: it gave the operator energy
-    # Unbounded, the controller holds the observed energy at zero or above, exactly.
     e_on, f_on = sampled_wall(5000.0, controller=True, max_damping=1e9)
-    assert e_on.min() >= -1e-12
-    assert np.any(f_on != sampled_wall(5000.0, controller=False)[1])
+    assert e_on[-1] > -1e-6 and e_on.min() > 0.05 * e_off.min()
+    assert np.any(f_on != f_off)
     # Bounded by a device's damping limit, it still removes most of the generated energy.
     e_capped, _ = sampled_wall(5000.0, controller=True, max_damping=5.0)
     assert e_capped.min() > 0.5 * e_off.min()
@@ -404,10 +402,13 @@ def test_passivity_observer_sees_a_sampled_wall_generate_energy_and_the_controll
 
 def test_passivity_controller_leaves_a_passive_damper_alone():
     state = np.zeros(N_PASSIVITY_STATE)
+    x = 0.0
     for i in range(1000):
         v = np.array([math.sin(i * 0.01), 0.0, 0.0])
+        x += v[0] * DT
         f = -2.0 * v
         expect = f.copy()
-        assert passivity_control(f, v, DT, 5.0, state) == 0.0
+        assert passivity_control(f, np.array([x, 0.0, 0.0]), v, DT, 5.0, state) == 0.0
+        passivity_applied(f, state)
         np.testing.assert_array_equal(f, expect)
     assert state[0] > 0

@@ -1,0 +1,48 @@
+"""The driver interface.
+
+A driver owns three float64 arrays that the nogil servo loop reads and writes through the
+driver's numba kernels: ``state`` (changes every tick), ``params`` (set at open) and ``table``
+(2-D, e.g. a scripted motion or a recording). The loop dispatches on ``kind``, a small integer,
+so every driver's kernels are compiled into the one loop and the loop stays cacheable.
+
+Drivers in the registry (``drivers.REGISTRY``) also provide ``from_config(config, scene)``.
+
+A read returns a status: 0 for good data, otherwise a driver error code (the loop zeroes the
+force in that tick and flags ``faults.DRIVER_ERROR``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+KIND_SIM = 1
+KIND_REPLAY = 2
+
+READ_OK = 0
+READ_ERROR = 1  # the device reported an error
+READ_STALE = 2  # the device's frame counter stopped: a stuck encoder or a dead link
+
+
+class Driver:
+    """Base class: subclasses fill the arrays and may override ``open``/``close``."""
+
+    kind: int = 0
+    name: str = ""
+
+    def __init__(self):
+        self.state = np.zeros(1)
+        self.params = np.zeros(1)
+        self.table = np.zeros((1, 1))
+
+    def initial_q(self) -> np.ndarray:
+        """Joint angles (rad) expected at the first tick, to start the proxy at the tip."""
+        return np.zeros(3)
+
+    def open(self) -> None:
+        """Acquire the device; called once before the loop starts."""
+
+    def close(self) -> None:
+        """Release the device; called after the loop has stopped with zero force."""
+
+    def describe(self) -> dict:
+        return {"kind": self.name}

@@ -1,0 +1,190 @@
+"""The daemon: Config -> load (scene, driver, shared memory) -> Server.run.
+
+Threads: the servo loop (one nogil numba call), the scene feed (local geometry) and the edge
+(ring -> sinks). The main thread handles signals and prints the status line. Stopping always goes
+the same way: the force ramps to zero, the loop stops, the edge drains, the driver closes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numba
+import numpy as np
+
+from . import faults
+from . import kinematics as kin
+from .config import Config
+from .drivers import driver_class
+from .errors import ConfigError
+from .rendering.safety import safety_params
+from .scene import load_scene
+from .servo import loop as L
+from .servo.edge import Edge, Sink, Stats
+from .servo.feed import SceneFeed
+from .servo.shared import GeometryExchange, Ring
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def resolve(path: str, config_dir: Path | None) -> Path:
+    """A relative path from the config file's folder, the working directory or the repository."""
+    p = Path(path)
+    if p.is_absolute():
+        return p
+    for base in ([config_dir] if config_dir else []) + [Path.cwd(), REPO]:
+        if (base / p).exists():
+            return base / p
+    return p
+
+
+class Server:
+    def __init__(self, config: Config, *, config_dir: Path | None = None, scene=None, driver=None, sinks: list[Sink] = ()):
+        self.config = config
+        c = config.servo
+        self.period_ns = int(round(1e9 / c.rate_hz))
+        self.scene = scene if scene is not None else load_scene(resolve(config.scene.path, config_dir), config.device)
+        self.driver = driver if driver is not None else driver_class(config.driver.kind).from_config(config, self.scene)
+        self.arm = config.device.arm
+        self.control = np.zeros(L.N_CONTROL)
+        ctl = self.control
+        ctl[L.CT_MAX_TICKS] = -1
+        ctl[L.CT_PERIOD_NS] = self.period_ns
+        ctl[L.CT_SPIN_NS] = 2 * self.period_ns if c.mode == "busy" else c.spin_us * 1e3
+        ctl[L.CT_EDGE_TIMEOUT_NS] = c.edge_timeout_ms * 1e6
+        ctl[L.CT_STALE_NS] = c.stale_geometry_ms * 1e6
+        ctl[L.CT_OVERRUN_STREAK] = c.overrun_streak
+        ctl[L.CT_PASSIVITY] = 1.0 if c.passivity else 0.0
+        ctl[L.CT_MAX_DAMPING] = config.device.max_damping
+        ctl[L.CT_VEL_ALPHA] = 1.0 - np.exp(-2 * np.pi * c.velocity_filter_hz / c.rate_hz)
+        ctl[L.CT_STIFFNESS_SCALE] = 1.0
+        self.safety = safety_params(config.device.max_force, c.max_velocity, c.ramp_in_s, c.ramp_out_s, self.period_ns * 1e-9)
+        self.feedback = np.zeros(L.N_FEEDBACK)
+        tip = kin.forward(self.driver.initial_q(), self.arm)
+        self.feedback[L.FB_TIP : L.FB_TIP + 3] = self.feedback[L.FB_PROXY : L.FB_PROXY + 3] = tip
+        self.ring = Ring(c.ring_size)
+        self.exchange = GeometryExchange(config.scene.local_capacity, max(64, len(self.scene.objects)), max(16, len(self.scene.effects)))
+        self.feed = SceneFeed(self.scene, self.exchange, self.feedback, config.scene.local_radius, config.scene.refresh_hz)
+        self.stats = Stats()
+        self.edge = Edge(self.ring, self.control, [self.stats, *sinks])
+        self.ticks = 0
+        self.warnings: list[str] = []
+        self.loop_error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name="omni-servo", daemon=True)
+
+    # -- the loop ------------------------------------------------------------------------------
+
+    def _args(self):
+        d, g, p = self.driver, self.exchange.shared, self.exchange.private
+        return (d.kind, d.state, d.params, d.table, self.arm.params, self.control, self.safety, self.feedback,
+                *g.arrays(), *p.arrays(), self.ring.f8, self.ring.i8, self.ring.head)  # fmt: skip
+
+    def compile(self) -> float:
+        """Compile (or load from cache) the loop for these arguments; returns the seconds it took."""
+        t0 = time.perf_counter()
+        L.run_loop.compile(tuple(numba.typeof(a) for a in self._args()))
+        return time.perf_counter() - t0
+
+    def _loop(self) -> None:
+        c = self.config.servo
+        try:
+            if c.cpu >= 0:
+                os.sched_setaffinity(0, {c.cpu})
+            if c.sched_fifo:
+                try:
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+                except PermissionError:
+                    self.warnings.append("SCHED_FIFO not permitted; running SCHED_OTHER")
+            self.ticks = L.run_loop(*self._args())
+        except BaseException as e:
+            self.loop_error = e
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def start(self, duration_s: float | None = None) -> None:
+        if duration_s is not None:
+            self.control[L.CT_MAX_TICKS] = int(round(duration_s * 1e9 / self.period_ns))
+        self.compile()
+        self.driver.open()
+        self.feed.start()
+        self.edge.start()
+        self._thread.start()
+
+    def request_stop(self) -> None:
+        """Ask the loop to ramp the force out and stop."""
+        self.control[L.CT_STOP] = 1.0
+
+    def running(self) -> bool:
+        return self._thread.is_alive()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def stop(self) -> dict:
+        """Ramp out, stop the loop, drain the edge, stop the feed, close the driver; returns the summary."""
+        self.request_stop()
+        self.wait(10.0)
+        self.edge.stop()
+        self.feed.stop()
+        self.driver.close()
+        return self.summary()
+
+    def summary(self) -> dict:
+        s = self.stats.summary(self.period_ns)
+        s["dropped_records"] = self.edge.reader.missed
+        s["scene_refreshes"] = self.feed.refreshes
+        s["exit"] = {L.EXIT_MAX_TICKS: "duration reached", L.EXIT_STOP: "stop requested"}.get(int(self.control[L.CT_EXIT]), "not stopped")
+        if self.edge.errors:
+            s["edge_errors"] = self.edge.errors
+        if self.feed.error is not None:
+            s["scene_error"] = repr(self.feed.error)
+        if self.warnings:
+            s["warnings"] = self.warnings
+        return s
+
+    # -- the daemon ----------------------------------------------------------------------------
+
+    def status_line(self, window: np.ndarray, seconds: float) -> str:
+        if not len(window):
+            return "waiting for ticks"
+        last = window[-1]
+        err = np.abs(window["period_error_ns"]) / 1e3
+        obj = int(last["object"])
+        contact = self.scene.objects[obj].name if 0 <= obj < len(self.scene.objects) else "-"
+        seen = faults.describe(int(np.bitwise_or.reduce(window["flags"])) & ~(faults.CONTACT | faults.CLAMPED))
+        return (
+            f"rate {len(window) / seconds:7.1f} Hz | jitter p99 {np.percentile(err, 99):7.1f} us | "
+            f"contact {contact:>10} | force {np.linalg.norm(last['force']):5.2f} N | faults {','.join(seen) or 'none'}"
+        )
+
+    def run(self, duration_s: float | None = None, out: Callable[[str], None] = print, status_every: float = 0.5,
+            launched: float | None = None) -> dict:  # fmt: skip
+        """Run in the foreground until the duration ends or a signal arrives; returns the summary.
+        ``launched`` (time.perf_counter) is when the process started, for the first-tick report."""
+        signals = []
+
+        def on_signal(signum, frame):
+            signals.append(signum)
+            if len(signals) > 1:
+                os._exit(128 + signum)  # the second signal forces the exit
+            self.request_stop()
+
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            t0 = time.perf_counter() if launched is None else launched
+            self.start(duration_s)
+            while self.control[L.CT_TICKS] == 0 and self.running():
+                time.sleep(0.001)
+            out(f"first tick {time.perf_counter() - t0:.2f} s after launch")
+            while not self.wait(status_every):
+                out(self.status_line(self.stats.take_window(), status_every))
+            return self.stop()
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)

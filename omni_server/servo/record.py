@@ -1,0 +1,54 @@
+"""The tick record: one row per servo tick, a fixed numpy structured dtype.
+
+Every field is 8 bytes, so the loop writes a record through two flat views of the same memory
+(float64 and int64 columns) and the edge reads it back as this dtype. Units: SI, times in ns.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: (name, kind, count, unit, meaning). ``kind`` is "i8" or "f8"; vectors are (x, y, z) or joints 1-3.
+FIELDS = [
+    ("tick", "i8", 1, "", "tick index since the loop started"),
+    ("t_ns", "i8", 1, "ns", "CLOCK_MONOTONIC at the start of the tick"),
+    ("q", "f8", 3, "rad", "joint angles theta1..theta3 (paper frame, theta3 absolute)"),
+    ("qdot", "f8", 3, "rad/s", "joint velocities (filtered difference of q)"),
+    ("x", "f8", 3, "m", "tip position, forward kinematics (eq. 2)"),
+    ("xdot", "f8", 3, "m/s", "tip velocity J qdot (eq. 14)"),
+    ("proxy", "f8", 3, "m", "surface proxy position"),
+    ("force", "f8", 3, "N", "force sent to the device, after safety"),
+    ("tau", "f8", 3, "N m", "joint torques J^T F (eq. 19)"),
+    ("normal", "f8", 3, "", "contact normal (zero out of contact)"),
+    ("depth", "f8", 1, "m", "penetration depth (zero out of contact)"),
+    ("object", "i8", 1, "", "index of the touched object, -1 for none"),
+    ("buttons", "i8", 1, "", "stylus button bits"),
+    ("manipulability", "f8", 1, "m^3", "|det J| (eq. 20)"),
+    ("flags", "i8", 1, "", "fault/safety bits, see omni_server.faults"),
+    ("period_error_ns", "i8", 1, "ns", "tick start minus its deadline"),
+    ("compute_ns", "i8", 1, "ns", "time from tick start to the torque write"),
+]
+
+TICK_DTYPE = np.dtype([(name, kind, (n,)) if n > 1 else (name, kind) for name, kind, n, _, _ in FIELDS])
+assert TICK_DTYPE.itemsize % 8 == 0
+WORDS = TICK_DTYPE.itemsize // 8
+
+
+def _columns() -> dict[str, int]:
+    return {name: TICK_DTYPE.fields[name][1] // 8 for name, *_ in FIELDS}
+
+
+COL = _columns()
+# Column indices the loop writes, as module constants so numba folds them.
+C_TICK, C_T, C_Q, C_QDOT, C_X, C_XDOT = COL["tick"], COL["t_ns"], COL["q"], COL["qdot"], COL["x"], COL["xdot"]
+C_PROXY, C_FORCE, C_TAU, C_NORMAL, C_DEPTH = COL["proxy"], COL["force"], COL["tau"], COL["normal"], COL["depth"]
+C_OBJECT, C_BUTTONS, C_MANIP, C_FLAGS = COL["object"], COL["buttons"], COL["manipulability"], COL["flags"]
+C_PERIOD_ERR, C_COMPUTE = COL["period_error_ns"], COL["compute_ns"]
+
+
+def describe() -> list[dict]:
+    """The field table, for schemas embedded in recordings and the wire-format doc."""
+    return [
+        {"name": name, "type": kind, "count": n, "unit": unit, "offset": TICK_DTYPE.fields[name][1], "doc": doc}
+        for name, kind, n, unit, doc in FIELDS
+    ]

@@ -1,0 +1,81 @@
+"""``omni-server run`` as a real subprocess: duration, signals, startup errors, warm start."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .conftest import ROOT, run_cli
+
+
+def loop_stats(stdout: str) -> dict:
+    line = [ln for ln in stdout.splitlines() if ln.startswith("loop stats: ")][-1]
+    return json.loads(line[len("loop stats: ") :])
+
+
+def spawn(*args):
+    exe = Path(sys.executable).with_name("omni-server")
+    return subprocess.Popen([str(exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+
+def wait_for_line(proc, prefix, timeout=120):
+    deadline = time.monotonic() + timeout
+    lines = []
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if line.startswith(prefix):
+            return lines
+    raise AssertionError(f"no {prefix!r} line: {lines}")
+
+
+def test_run_for_a_duration_prints_the_loop_stats():
+    r = run_cli("run", "--duration", "3", timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    stats = loop_stats(r.stdout)
+    assert 3000 <= stats["ticks"] <= 3100 and stats["exit"] == "duration reached"
+    assert stats["rate_hz"] == __import__("pytest").approx(1000.0, rel=0.01)
+    assert stats["dropped_records"] == 0
+    assert stats["last_force_n"] == [0.0, 0.0, 0.0]
+    assert sum(ln.startswith("rate ") for ln in r.stdout.splitlines()) >= 4  # the live status line, twice a second
+    first = [ln for ln in r.stdout.splitlines() if ln.startswith("first tick")][0]
+    assert float(first.split()[2]) < 2.0  # warm start (the cache is filled by now)
+
+
+def test_sigterm_ramps_out_and_exits_zero_with_zero_force():
+    proc = spawn("run", "--script", "press")
+    wait_for_line(proc, "first tick")
+    time.sleep(2.5)  # pressing on the box by now
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    stats = loop_stats(out)
+    assert stats["exit"] == "stop requested" and stats["last_force_n"] == [0.0, 0.0, 0.0]
+    assert "shutdown" in stats["faults_seen"] and "contact" in stats["faults_seen"]
+
+
+def test_a_second_signal_forces_the_exit():
+    proc = spawn("run", "--set", "servo.ramp_out_s=1.0", "--set", "servo.ramp_in_s=0")
+    wait_for_line(proc, "first tick")
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGINT
+
+
+def test_startup_failures_exit_nonzero_with_one_line(tmp_path):
+    cases = [
+        (("run", "--driver", "nope"), 3, "unknown driver 'nope'"),
+        (("run", "--scene", str(tmp_path / "missing.toml")), 5, "missing.toml"),
+        (("--config", str(tmp_path / "missing.toml"), "run"), 3, "file not found"),
+        (("run", "--rate", "100"), 3, "servo.rate_hz"),
+    ]
+    for args, code, text in cases:
+        r = run_cli(*args, "--duration", "1", timeout=120, cwd=ROOT)
+        assert r.returncode == code, (args, r.stderr)
+        assert text in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr

@@ -1,0 +1,164 @@
+"""The servo engine in-process: the simulated device pressing, tracing and failing, for real time."""
+
+import time
+
+import numpy as np
+import pytest
+
+from omni_server import faults
+from omni_server import kinematics as kin
+from omni_server.config import load_config
+from omni_server.drivers.sim import SimDriver
+from omni_server.scene import load_scene, load_scene_text
+from omni_server.server import Server
+from omni_server.servo.loop import CT_TICKS
+from omni_server.servo.record import TICK_DTYPE
+from omni_server.servo.shared import Ring
+
+from .conftest import ROOT
+
+WALL = """
+[scene]
+allow_unsafe_stiffness = true
+[[object]]
+name = "wall"
+type = "box"
+position = [0.0, -0.05, -0.02]
+size = [0.06, 0.04, 0.06]
+[object.material]
+stiffness = {k}
+damping = 0.0
+"""
+
+
+class Collect:
+    def __init__(self):
+        self.batches = []
+
+    def __call__(self, batch):
+        self.batches.append(batch)
+
+    @property
+    def records(self):
+        return np.concatenate(self.batches)
+
+
+def run(overrides=(), seconds=3.0, scene=None, driver=None, during=None):
+    config = load_config(None, list(overrides))
+    sink = Collect()
+    server = Server(config, scene=scene, driver=driver, sinks=[sink])
+    server.start(duration_s=seconds)
+    if during:
+        during(server)
+    assert server.wait(seconds + 30)
+    summary = server.stop()
+    return sink.records, summary, server
+
+
+def wall(k):
+    return load_scene_text(WALL.format(k=k), "<wall>", ROOT)
+
+
+# --- ring ---------------------------------------------------------------------------------------
+
+
+def test_ring_readers_count_what_they_missed():
+    ring = Ring(1024)
+    reader = ring.reader(start=0)
+    ring.i8[:, 0] = np.arange(1024)
+    ring.head[0] = 1000
+    assert len(reader.drain()) == 1000 and reader.missed == 0
+    ring.head[0] = 3500  # the producer lapped this reader
+    got = reader.drain()
+    assert reader.missed == 3500 - 1024 - 1000 and len(got) == 1024
+    assert got.dtype == TICK_DTYPE
+
+
+# --- press: the hand is a spring, the wall another ---------------------------------------------
+
+
+def settle(records, seconds):
+    tail = records[-int(seconds * 1000) - 60 : -60]  # before the shutdown ramp
+    return tail["depth"], tail["force"][:, 1]
+
+
+def test_press_settles_at_the_predicted_penetration():
+    force = 1.0
+    records, summary, _ = run(["driver.script=press", f"driver.press_force={force}"], seconds=4.0, scene=wall(500.0))
+    depth, fy = settle(records, 1.0)
+    assert depth.mean() == pytest.approx(force / 500.0, rel=0.10)  # F_hand / k
+    assert np.ptp(depth) < 0.2 * depth.mean()  # settled, not oscillating
+    assert summary["dropped_records"] == 0
+
+
+def oscillation(records):
+    """Peak-to-peak tip speed in the last second of pressing (m/s)."""
+    tail = records[-1060:-60]
+    return float(np.ptp(np.linalg.norm(tail["xdot"], axis=1)))
+
+
+def test_a_wall_stiffer_than_nominal_needs_the_passivity_controller():
+    stiff = wall(6000.0)  # 8.6 x the Omni's nominal 700 N/m
+    on, _, _ = run(["driver.script=press", "servo.passivity=true"], seconds=4.0, scene=stiff)
+    off, _, _ = run(["driver.script=press", "servo.passivity=false"], seconds=4.0, scene=stiff)
+    assert oscillation(off) > 5 * oscillation(on), (oscillation(off), oscillation(on))
+    # Off, the wall bounces: contact breaks every cycle. On, it holds.
+    assert np.mean(off[-1060:-60]["object"] < 0) > 0.2 and np.all(on[-1060:-60]["object"] >= 0)
+    depth, _ = settle(on, 1.0)
+    assert depth.mean() == pytest.approx(1.0 / 6000.0, rel=0.5)
+    assert np.any(on["flags"] & faults.PASSIVITY)
+
+
+# --- faults zero the force in the tick they happen ---------------------------------------------
+
+
+def sim_in_contact(**faults_at):
+    config = load_config(None, ["driver.script=press"])
+    scene = wall(500.0)
+    base = SimDriver.from_config(config, scene)
+    return scene, SimDriver(config.device.arm, base.table, base.initial_q(), **faults_at)
+
+
+@pytest.mark.parametrize("fault", ["nan_tick", "error_tick", "stuck_tick"])
+def test_driver_faults_zero_the_force_in_the_same_tick(fault):
+    scene, driver = sim_in_contact(**{fault: 2500})
+    records, _, _ = run(["driver.script=press"], seconds=3.0, scene=scene, driver=driver)
+    at = records[records["tick"] == 2500][0]
+    before = records[records["tick"] == 2499][0]
+    assert np.linalg.norm(before["force"]) > 0.5 and not before["flags"] & faults.DRIVER_ERROR
+    assert at["flags"] & faults.DRIVER_ERROR and np.all(at["force"] == 0) and np.all(at["tau"] == 0)
+    assert np.all(np.isfinite(records["tau"]))
+
+
+def test_a_stalled_scene_thread_zeroes_the_force_once_its_geometry_is_stale():
+    def stall_midway(server):
+        while server.control[CT_TICKS] < 2500:
+            time.sleep(0.0005)  # a spinning Python thread would starve the scene thread of the GIL
+        server.feed.stall()
+
+    records, _, _ = run(["driver.script=press", "servo.stale_geometry_ms=20"], seconds=3.5, scene=wall(500.0), during=stall_midway)
+    stale = records[(records["flags"] & faults.GEOMETRY_STALE) != 0]
+    assert len(stale) > 0
+    first = stale[0]
+    prior = records[records["tick"] == first["tick"] - 1][0]
+    assert np.linalg.norm(prior["force"]) > 0.5 and np.all(first["force"] == 0)
+    assert first["tick"] - 2500 <= 25  # within the 20 ms staleness bound (and a refresh period)
+    assert np.all(stale["force"] == 0)
+
+
+# --- the paper's experiments run to completion --------------------------------------------------
+
+
+@pytest.mark.parametrize("script, scene, seconds", [("cylinder", "cylinder", 8.0), ("labyrinth", "labyrinth", 13.0)])
+def test_scripted_experiments_stay_in_the_workspace_and_touch(script, scene, seconds):
+    records, summary, server = run([f"driver.script={script}", f"scene.path=scenes/{scene}.toml"], seconds=seconds)
+    assert summary["ticks"] >= seconds * 1000
+    assert kin.admissible(records["q"]).all()
+    touched = records["object"][records["object"] >= 0]
+    assert len(touched) > 2000, "the stylus hardly touched the objects"
+    if script == "cylinder":
+        # The rim is traced: the tip sweeps all around the bottle's axis while in contact.
+        x = records["x"][records["object"] >= 0]
+        angle = np.arctan2(x[:, 2] + 0.02, x[:, 0])
+        assert np.ptp(np.unwrap(angle)) > 1.8 * np.pi
+    assert np.all(np.linalg.norm(records["force"], axis=1) <= load_config().device.max_force)
