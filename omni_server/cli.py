@@ -93,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))
+    be.add_argument("--scheduling", action="store_true", help="servo: also compare CPU pinning and SCHED_FIFO")
     be.set_defaults(handler=_cmd_bench)
 
     for sub in commands.choices.values():

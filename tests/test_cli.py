@@ -51,3 +51,15 @@ def test_bench_kinematics_prints_the_figures(cli):
     figures = json.loads(r.stdout)["kinematics"]
     assert figures["per_tick"]["numba_from_python_ns"]["median_ns"] > 0
     assert figures["batch"]["numba_configs_per_s"] > 0 and figures["batch"]["numpy_configs_per_s"] > 0
+
+
+def test_bench_servo_prints_both_rates_against_the_bare_loop(cli):
+    import os
+
+    r = cli("bench", "servo", timeout=600, env={**os.environ, "OMNI_BENCH_QUICK": "1"})
+    assert r.returncode == 0, r.stderr
+    figures = json.loads(r.stdout)["servo"]
+    for rate in ("1kHz", "4kHz"):
+        f = figures[rate]
+        assert f["servo"]["ticks"] > 0 and f["bare_loop"]["ticks"] > 0
+        assert f["ring_records_dropped"] == 0 and f["scene_refresh_hz"] > 0

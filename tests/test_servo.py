@@ -11,6 +11,7 @@ from omni_server.config import load_config
 from omni_server.drivers.sim import SimDriver
 from omni_server.scene import load_scene, load_scene_text
 from omni_server.server import Server
+from omni_server.rendering.safety import SP_MAX_FORCE
 from omni_server.servo.loop import CT_TICKS
 from omni_server.servo.record import TICK_DTYPE
 from omni_server.servo.shared import Ring
@@ -162,3 +163,16 @@ def test_scripted_experiments_stay_in_the_workspace_and_touch(script, scene, sec
         angle = np.arctan2(x[:, 2] + 0.02, x[:, 0])
         assert np.ptp(np.unwrap(angle)) > 1.8 * np.pi
     assert np.all(np.linalg.norm(records["force"], axis=1) <= load_config().device.max_force)
+
+
+def test_parameters_reach_the_running_loop_without_recompiling():
+    def lower_the_limit(server):
+        while server.control[CT_TICKS] < 2500:
+            time.sleep(0.0005)
+        server.safety[SP_MAX_FORCE] = 0.4  # what a params command does
+
+    records, _, _ = run(["driver.script=press", "driver.press_force=1.0"], seconds=3.5, scene=wall(500.0), during=lower_the_limit)
+    before = records[(records["tick"] > 2200) & (records["tick"] < 2450)]
+    after = records[records["tick"] > 2600]
+    assert np.linalg.norm(before["force"], axis=1).max() > 0.9
+    assert np.linalg.norm(after["force"], axis=1).max() <= 0.4

@@ -16,6 +16,7 @@ import numpy as np
 BENCHMARKS = {
     "kinematics": "omni_server.bench.kinematics",
     "rendering": "omni_server.bench.rendering",
+    "servo": "omni_server.bench.servo",
 }
 
 

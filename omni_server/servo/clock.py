@@ -6,6 +6,8 @@ rather than a ctypes pointer, so the functions that use them can be cached (``ca
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 
 import numpy as np
@@ -71,6 +73,19 @@ def wait_until(deadline_ns, spin_ns, ts):
     while now < deadline_ns:
         now = monotonic_ns(ts)
     return now
+
+
+#: Niceness of the helper threads (scene feed, edge): on a 2-core machine they share a core with
+#: the busy-waiting servo now and then, and should lose those contests.
+HELPER_NICENESS = 5
+
+
+def yield_to_servo() -> None:
+    """Lower the calling thread's scheduling priority (Linux: niceness is per thread)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), HELPER_NICENESS)
+    except (OSError, AttributeError):
+        pass  # not permitted or not Linux: keep the default priority
 
 
 def python_monotonic_ns() -> int:

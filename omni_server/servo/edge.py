@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from .. import faults
-from .clock import python_monotonic_ns
+from .clock import python_monotonic_ns, yield_to_servo
 from .loop import CT_EDGE_HEARTBEAT_NS
 from .record import TICK_DTYPE
 from .shared import Ring
@@ -104,6 +104,7 @@ class Edge:
         return len(batch)
 
     def _run(self) -> None:
+        yield_to_servo()
         while not self._stop.is_set():
             self.pump()
             time.sleep(self.interval)

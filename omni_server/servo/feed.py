@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from ..scene.query import LocalGeometry, LocalQuery
-from .clock import python_monotonic_ns
+from .clock import python_monotonic_ns, yield_to_servo
 from .loop import FB_PROXY
 from .shared import GeometryExchange
 
@@ -71,6 +71,7 @@ class SceneFeed:
 
     def _run(self) -> None:
         next_t = time.monotonic()
+        yield_to_servo()
         try:
             while not self._stop.is_set():
                 self._resume.wait()

@@ -1,0 +1,138 @@
+"""``omni-server bench servo``: the servo loop's timing against the machine's own noise floor.
+
+The servo runs the dense 80k-triangle scene with a scripted operator tracing over the rock (a
+labyrinth-style path, pressing on the surface) while the edge drains the ring. Alternating with
+it in blocks, in the same run, a bare numba loop busy-waits to the same deadlines doing nothing:
+what it misses is the shared machine's preemption, which no loop can beat. Figures: period error
+(start minus deadline) p50/p99/p99.9/max, missed deadlines (started over one period late),
+compute per tick, scene-thread refresh rate, ring records dropped.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import replace
+
+import numpy as np
+from numba import njit
+
+from .. import kinematics as kin
+from ..config import Config
+from ..drivers import scripts
+from ..drivers.sim import SimDriver
+from ..scene import load_scene
+from ..server import REPO, Server
+from ..servo.clock import monotonic_ns, wait_until
+
+
+@njit(cache=True, nogil=True)
+def bare_loop(period_ns, ticks, spin_ns, errors):
+    """Busy-wait (or sleep then spin) to absolute deadlines, recording each start's lateness."""
+    ts = np.zeros(2, dtype=np.int64)
+    deadline = monotonic_ns(ts)
+    for i in range(ticks):
+        now = wait_until(deadline, spin_ns, ts)
+        errors[i] = now - deadline
+        deadline += period_ns
+        if now - deadline > 100 * period_ns:
+            deadline = now
+
+
+def timing(errors_ns: np.ndarray, period_ns: int) -> dict:
+    e = np.asarray(errors_ns, dtype=float)
+    return {
+        "ticks": int(e.size),
+        "period_error_us": {
+            "p50": float(np.percentile(e, 50)) / 1e3,
+            "p99": float(np.percentile(e, 99)) / 1e3,
+            "p99.9": float(np.percentile(e, 99.9)) / 1e3,
+            "max": float(e.max()) / 1e3,
+        },
+        "missed_deadlines": int(np.count_nonzero(e > period_ns)),
+        "missed_share": float(np.count_nonzero(e > period_ns) / e.size),
+    }
+
+
+def rock_tour(scene, start, seconds: float, laps: int) -> np.ndarray:
+    """A path over the rock's upper surface, pressed lightly, like the labyrinth trace."""
+    lo, hi = scene.bounds
+    c = 0.5 * (lo + hi)
+    r = 0.35 * (hi[0] - lo[0])
+    a = np.linspace(0, 2 * np.pi * laps, 24 * laps)
+    pts = np.stack([c[0] + r * np.cos(a) * np.linspace(1, 0.3, a.size), np.full(a.size, hi[1] + 0.01), c[2] + r * np.sin(a)], axis=1)
+    surf = np.array([scripts.nearest_surface(scene, p)[0] for p in pts])
+    return scripts.trace(surf, start, seconds, 0.004)
+
+
+class _Blocks:
+    """Run the servo for one block at a time on one long script, collecting records."""
+
+    def __init__(self, config: Config, scene, seconds_total: float):
+        self.config, self.scene = config, scene
+        start = scripts.start_point(scene, config.device.arm)
+        self.table = rock_tour(scene, start, seconds_total, laps=max(1, int(seconds_total // 10)))
+        self.q0 = kin.inverse(start, config.device.arm)
+
+    def run(self, seconds: float) -> tuple[np.ndarray, dict]:
+        driver = SimDriver(self.config.device.arm, self.table, self.q0, hand_stiffness=self.config.driver.hand_stiffness)
+        records = []
+        server = Server(self.config, scene=self.scene, driver=driver, sinks=[lambda b: records.append(b["period_error_ns"].copy())])
+        server.compile()
+        t0 = time.monotonic()
+        refreshes0 = server.feed.refreshes
+        server.start(duration_s=seconds)
+        server.wait(seconds + 30)
+        summary = server.stop()
+        summary["refresh_hz"] = (server.feed.refreshes - refreshes0) / (time.monotonic() - t0)
+        return np.concatenate(records), summary
+
+
+def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) -> dict:
+    cfg = replace(config, servo=replace(config.servo, rate_hz=rate_hz))
+    period = int(round(1e9 / rate_hz))
+    spin = 2 * period if cfg.servo.mode == "busy" else int(cfg.servo.spin_us * 1e3)
+    runner = _Blocks(cfg, scene, block_s)
+    servo_err, bare_err, compute50, compute99, refresh, dropped = [], [], [], [], [], 0
+    for _ in range(blocks):
+        err, summary = runner.run(block_s)
+        servo_err.append(err)
+        compute50.append(summary["compute_us"]["p50"])
+        compute99.append(summary["compute_us"]["p99"])
+        refresh.append(summary["refresh_hz"])
+        dropped += summary["dropped_records"]
+        bare = np.empty(int(block_s * rate_hz), dtype=np.int64)
+        bare_loop(period, len(bare), spin, bare)
+        bare_err.append(bare)
+    servo, floor = timing(np.concatenate(servo_err), period), timing(np.concatenate(bare_err), period)
+    return {
+        "rate_hz": rate_hz,
+        "blocks": blocks,
+        "block_s": block_s,
+        "servo": servo | {"compute_us": {"p50": float(np.median(compute50)), "p99": float(np.median(compute99))}},
+        "bare_loop": floor,
+        "excess_missed_share": servo["missed_share"] - floor["missed_share"],
+        "p99.9_ratio_to_bare": servo["period_error_us"]["p99.9"] / max(floor["period_error_us"]["p99.9"], 1e-3),
+        "scene_refresh_hz": float(np.median(refresh)),
+        "ring_records_dropped": dropped,
+    }
+
+
+def run(config: Config, args) -> dict:
+    scene = load_scene(REPO / "scenes" / "dense_mesh.toml", config.device)
+    quick = os.environ.get("OMNI_BENCH_QUICK") == "1"  # a short smoke run for tests
+    b1, s1, b4, s4 = (1, 2.0, 1, 1.0) if quick else (6, 10.0, 2, 10.0)
+    result = {
+        "1kHz": compare(config, scene, 1000.0, b1, s1),
+        "4kHz": compare(config, scene, 4000.0, b4, s4),
+        "targets_1kHz": {"excess_missed_share_max": 1e-4, "period_error_p99_us_max": 20, "p99.9_ratio_to_bare_max": 2,
+                         "compute_p99_us_max": 50, "ring_records_dropped": 0},
+        "targets_4kHz": {"missed_share_max": 1e-3},
+    }  # fmt: skip
+    if getattr(args, "scheduling", False):
+        result["scheduling_1kHz"] = {
+            name: compare(replace(config, servo=replace(config.servo, **kw)), scene, 1000.0, 1 if quick else 2, s1)
+            for name, kw in (("default", {}), ("pinned_cpu1", {"cpu": 1}), ("sched_fifo", {"sched_fifo": True}),
+                             ("fifo_and_pinned", {"sched_fifo": True, "cpu": 1}))
+        }  # fmt: skip
+    return result
