@@ -4,7 +4,7 @@ The servo runs the dense 80k-triangle scene with a scripted operator tracing ove
 labyrinth-style path, pressing on the surface) while the edge drains the ring. Alternating with
 it in blocks, in the same run, a bare numba loop busy-waits to the same deadlines doing nothing:
 what it misses is the shared machine's preemption, which no loop can beat. Figures: period error
-(start minus deadline) p50/p99/p99.9/max, missed deadlines (started over one period late),
+(start minus deadline) p50/p99/p99.9/max, missed deadlines (``clock.missed_deadlines``),
 compute per tick, scene-thread refresh rate, ring records dropped.
 """
 
@@ -23,24 +23,25 @@ from ..drivers import scripts
 from ..drivers.sim import SimDriver
 from ..scene import load_scene
 from ..server import REPO, Server
-from ..servo.clock import monotonic_ns, wait_until
+from ..servo.clock import missed_deadlines, monotonic_ns, next_deadline, wait_until
 
 
 @njit(cache=True, nogil=True)
 def bare_loop(period_ns, ticks, spin_ns, errors):
-    """Busy-wait (or sleep then spin) to absolute deadlines, recording each start's lateness."""
+    """Busy-wait (or sleep then spin) to absolute deadlines, paced as the servo, recording each
+    start's lateness."""
     ts = np.zeros(2, dtype=np.int64)
     deadline = monotonic_ns(ts)
     for i in range(ticks):
         now = wait_until(deadline, spin_ns, ts)
         errors[i] = now - deadline
-        deadline += period_ns
-        if now - deadline > 100 * period_ns:
-            deadline = now
+        deadline = next_deadline(deadline, now, period_ns)
 
 
 def timing(errors_ns: np.ndarray, period_ns: int) -> dict:
     e = np.asarray(errors_ns, dtype=float)
+    missed = missed_deadlines(errors_ns, period_ns)
+    skipped = int(np.sum(np.maximum(np.asarray(errors_ns) // period_ns - 1, 0)))
     return {
         "ticks": int(e.size),
         "period_error_us": {
@@ -49,8 +50,8 @@ def timing(errors_ns: np.ndarray, period_ns: int) -> dict:
             "p99.9": float(np.percentile(e, 99.9)) / 1e3,
             "max": float(e.max()) / 1e3,
         },
-        "missed_deadlines": int(np.count_nonzero(e > period_ns)),
-        "missed_share": float(np.count_nonzero(e > period_ns) / e.size),
+        "missed_deadlines": missed,
+        "missed_share": missed / (e.size + skipped),  # of all deadlines, ticked or skipped
     }
 
 

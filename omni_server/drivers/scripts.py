@@ -109,19 +109,19 @@ def _pause_warp(at, pause):
     return np.array(wall), np.array(path)
 
 
-def demo(scene, start, k_hand: float) -> np.ndarray:
-    """The default job: touch the scene's first objects in turn, slide a little, lift; repeat."""
-    rows, t = [[0.0, *start, 0]], 0.0
-    for _ in range(400):
-        for obj in range(len(scene.objects)):
-            centre = scene.objects[obj].mesh.bounds.mean(axis=0) if scene.objects[obj].kind != "plane" else start
-            surface, normal, hit = nearest_surface(scene, centre + [0.0, 0.06, 0.0])
-            target = surface - press_depth(1.0, scene.materials[hit, 0], k_hand) * normal
-            slide = target + [0.01, 0.0, 0.0]
-            for p, dt in ((surface + 0.01 * normal, 1.0), (target, 0.6), (slide, 1.0), (start, 1.0)):
-                t += dt
-                rows.append([t, *p, 0])
-    return np.array(rows, dtype=float)
+def demo(scene, start, k_hand: float, cycles: int = 400) -> np.ndarray:
+    """The default job: touch each object in turn, slide a little, lift; ``cycles`` times over."""
+    cycle, t = [], 0.0
+    for obj in scene.objects:
+        centre = obj.mesh.bounds.mean(axis=0) if obj.kind != "plane" else start
+        surface, normal, hit = nearest_surface(scene, centre + [0.0, 0.06, 0.0])
+        target = surface - press_depth(1.0, scene.materials[hit, 0], k_hand) * normal
+        for p, dt in ((surface + 0.01 * normal, 1.0), (target, 0.6), (target + [0.01, 0.0, 0.0], 1.0), (start, 1.0)):
+            t += dt
+            cycle.append([t, *p, 0.0])
+    one = np.array(cycle)
+    rows = [np.array([[0.0, *start, 0.0]])] + [one + [k * t, 0, 0, 0, 0] for k in range(cycles)]
+    return np.concatenate(rows)
 
 
 def from_csv(path: str) -> np.ndarray:

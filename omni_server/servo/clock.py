@@ -88,6 +88,23 @@ def yield_to_servo() -> None:
         pass  # not permitted or not Linux: keep the default priority
 
 
+@njit(cache=True, nogil=True)
+def next_deadline(deadline_ns, started_ns, period_ns):
+    """The deadline after ``deadline_ns`` for a tick that started at ``started_ns``. After a stall
+    the deadlines it swallowed are skipped, not run in a burst: one preemption is one late tick."""
+    deadline_ns += period_ns
+    if started_ns > deadline_ns:
+        deadline_ns += (started_ns - deadline_ns) // period_ns * period_ns + period_ns
+    return deadline_ns
+
+
+def missed_deadlines(period_errors_ns, period_ns: int) -> int:
+    """Deadlines that passed with no tick started within one period of them: a tick that starts
+    k periods and more late accounts for k (itself late, and the k - 1 skipped after it)."""
+    e = np.asarray(period_errors_ns)
+    return int(np.sum(np.maximum(e, 0) // period_ns))
+
+
 def python_monotonic_ns() -> int:
     """The same clock from Python, for the shell."""
     return time.monotonic_ns()

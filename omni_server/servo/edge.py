@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from .. import faults
-from .clock import python_monotonic_ns, yield_to_servo
+from .clock import missed_deadlines, python_monotonic_ns, yield_to_servo
 from .loop import CT_EDGE_HEARTBEAT_NS
 from .record import TICK_DTYPE
 from .shared import Ring
@@ -58,7 +58,7 @@ class Stats:
             "ticks": self.ticks,
             "duration_s": duration,
             "rate_hz": (self.ticks - 1) / duration if duration > 0 else 0.0,
-            "missed_deadlines": int(np.count_nonzero(err > period_ns)),
+            "missed_deadlines": missed_deadlines(err, period_ns),
             "period_error_us": {q: float(np.percentile(err, p)) / 1e3 for q, p in (("p50", 50), ("p99", 99), ("p99.9", 99.9))}
             | {"max": float(err.max()) / 1e3},
             "compute_us": {"p50": float(np.percentile(comp, 50)) / 1e3, "p99": float(np.percentile(comp, 99)) / 1e3},

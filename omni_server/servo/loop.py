@@ -29,7 +29,7 @@ from ..rendering import force as rf
 from ..rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control
 from ..rendering.safety import N_SAFETY_STATE, SS_GAIN, apply_safety
 from . import record as R
-from .clock import monotonic_ns, wait_until
+from .clock import monotonic_ns, next_deadline, wait_until
 from ..rendering.layout import N_COVER
 from .shared import GM_COUNT, GM_COVER, GM_N_EFFECTS, GM_STAMP_NS, GM_VERSION, ring_publish, take_geometry
 
@@ -51,7 +51,7 @@ CT_STIFFNESS_SCALE = 15  # multiplies every material's stiffness (runtime tuning
 # ... and by the loop (status).
 CT_RUNNING = 16  # 1 while the loop runs
 CT_TICKS = 17  # ticks run so far
-CT_MISSED = 18  # deadlines missed (a tick started more than one period late)
+CT_MISSED = 18  # deadlines missed (see clock.missed_deadlines)
 CT_LAST_FLAGS = 19
 CT_EXIT = 20  # why the loop stopped: 1 max ticks, 2 stop request
 CT_START_NS = 21
@@ -111,7 +111,7 @@ def run_loop(kind, dstate, dparams, dtable, arm, control, safety, feedback,
         t_start = now
         late_by = t_start - deadline
         if late_by > period:
-            missed += 1
+            missed += late_by // period
             streak += 1
         else:
             streak = 0
@@ -211,8 +211,7 @@ def run_loop(kind, dstate, dparams, dtable, arm, control, safety, feedback,
         if flags & faults.SHUTDOWN and sstate[SS_GAIN] == 0.0:
             control[CT_EXIT] = EXIT_STOP if control[CT_STOP] != 0.0 else EXIT_MAX_TICKS
             break
-        deadline += period
-        if now - deadline > 100 * period:
-            deadline = now  # after a long stall, resume the rhythm instead of bursting to catch up
+        # One preemption is one late tick; a streak means the loop itself cannot keep up.
+        deadline = next_deadline(deadline, now, period)
     control[CT_RUNNING] = 0.0
     return tick
