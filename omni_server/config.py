@@ -118,7 +118,7 @@ class SceneConfig:
 
     path: str = setting("scenes/default.toml", doc="scene file; relative paths from the config file's folder, else the repo")
     local_radius: float = setting(0.003, gt=0.0, le=0.5, doc="local geometry radius around the proxy (m); at least max_velocity / refresh_hz")
-    local_capacity: int = setting(256, ge=8, le=4096, doc="most triangles handed to the servo loop")
+    local_capacity: int = setting(64, ge=8, le=4096, doc="most triangles handed to the servo loop")
     refresh_hz: float = setting(500.0, ge=20.0, le=5000.0, doc="scene thread refresh rate (Hz)")
 
 

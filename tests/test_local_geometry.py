@@ -83,3 +83,15 @@ def test_thirty_mm_into_the_dense_mesh_pushes_out_through_the_entry_face(rock):
     # A naive nearest-surface renderer would push down here: the tip is past the rock's centre.
     nearest, _, _ = trimesh.proximity.closest_point(rock.objects[0].mesh, path[-1][None])
     assert nearest[0][1] < path[-1][1]
+
+
+def test_reused_fcl_answers_never_lose_a_triangle():
+    scene = load_scene(ROOT / "scenes" / "labyrinth.toml")
+    q, local = LocalQuery(scene, capacity=4096), LocalGeometry(4096)
+    rng = np.random.default_rng(3)
+    p = np.array([-0.05, -0.037, -0.05])
+    for _ in range(60):  # a random walk over the maze, 0-12 mm a step, sometimes jumping far
+        p = p + rng.normal(0, 0.004, 3) if rng.random() > 0.1 else rng.uniform([-0.05, -0.05, -0.06], [0.05, -0.02, 0.02])
+        n = q.fill(p, 0.006, local)
+        got = {int(np.flatnonzero(np.all(scene.tris == t, axis=(1, 2)))[0]) for t in local.tris[:n]}
+        assert got == within(scene, p, 0.006)

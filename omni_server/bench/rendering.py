@@ -2,8 +2,8 @@
 
 * kernel: ``rendering.force.render`` on 8, 64 and 256 local triangles of the 80k-triangle rock,
   the tip pressed in and circling, timed call by call inside a jitted loop;
-* local query: ``LocalQuery.fill`` (FCL sphere + copy) on the 12-, 5k- and 80k-triangle meshes,
-  along a path over each surface, as the scene thread runs it;
+* local query: ``LocalQuery.fill`` on the 12-, 5k- and 80k-triangle meshes, along the proxy's
+  path as the scene thread sees it (500 Hz, sliding at 0.2 m/s over each surface);
 * naive: ``trimesh.proximity.closest_point`` on the whole mesh, the per-tick query a renderer
   without local geometry would need, on the same points; and the ratio.
 """
@@ -67,13 +67,16 @@ def kernel_cost(scene, n_tris: int, ticks: int = 20000) -> dict:
     return {"triangles": n_tris, **_stats_ns(durations)}
 
 
-def surface_path(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
-    """n points 1 mm above the mesh, along a random walk over its upper half."""
-    rng = np.random.default_rng(seed)
-    pts, _ = trimesh.sample.sample_surface(mesh, 4 * n, seed=seed)
-    pts = pts[pts[:, 1] >= np.median(pts[:, 1])][:n]
-    _, _, tri = trimesh.proximity.closest_point(mesh, pts)
-    return pts + 0.001 * mesh.face_normals[tri] + rng.normal(0, 1e-4, pts.shape)
+def surface_path(mesh: trimesh.Trimesh, n: int, speed: float = 0.2, rate: float = 500.0) -> np.ndarray:
+    """n proxy positions 1 mm above the mesh, as the scene thread sees them at ``rate`` Hz while the
+    stylus slides over the upper half at ``speed`` m/s: a circle around the top, projected."""
+    lo, hi = mesh.bounds
+    c = 0.5 * (lo + hi)
+    r = 0.3 * (hi[0] - lo[0])
+    a = np.arange(n) * speed / rate / r
+    around = np.stack([c[0] + r * np.cos(a), np.full(n, hi[1] + 0.01), c[2] + r * np.sin(a)], axis=1)
+    surface, _, tri = trimesh.proximity.closest_point(mesh, around)
+    return surface + 0.001 * mesh.face_normals[tri]
 
 
 def query_cost(scene, capacity: int, margin: float, calls: int = 2000, naive_calls: int = 100) -> dict:

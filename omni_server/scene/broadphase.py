@@ -4,10 +4,11 @@ scan in numba says exactly which of their triangles.
 Measured here, python-fcl's mesh narrowphase costs about 2 us per reported triangle (a Python
 contact object each), so asking it for the 64-256 triangles around the proxy on the 80k-triangle
 rock takes 0.2-1.4 ms, and its broadphase callback costs about 3 us per pair. So FCL answers the
-question it answers fast and well, "does the query sphere touch this object's BVH?" (one contact,
-a few us), and then each touched object's triangles, sorted along a Morton curve into clusters of
-``CLUSTER`` neighbours with their bounding boxes, are scanned box by box and filtered by exact
-point-triangle distance.
+question it answers well, "does this sphere touch this object's BVH?" (one contact, 20-70 us on
+the rock), for a sphere ``GATE_SLACK`` larger than asked, and its answer is reused while the
+queries stay inside that sphere. Each object it names has its triangles sorted along a Morton
+curve into clusters of ``CLUSTER`` neighbours with bounding boxes, scanned box by box in numba and
+filtered by exact point-triangle distance.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ from numba import njit
 from ..rendering.geometry import closest_point_on_triangle, norm, sub, vec
 
 CLUSTER = 16
+#: FCL's answer for a sphere this much larger than asked stays valid while the queries stay inside
+#: it (m): the proxy moves a fraction of a millimetre per refresh, so FCL runs now and then.
+GATE_SLACK = 0.05
 
 
 def _morton(points: np.ndarray) -> np.ndarray:
@@ -38,8 +42,9 @@ def _morton(points: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _scan(center, radius, tris, lo, hi, members, first, last, out_idx, out_dist, n):
-    """Append to out_* the triangles of clusters first..last-1 within radius of center; returns the count."""
+def _scan(center, radius, tris, spheres, lo, hi, members, first, last, out_idx, out_dist, n):
+    """Append to out_* the triangles of clusters first..last-1 within radius of center; returns the
+    count. ``spheres`` (T, 4) bound each triangle (centre, radius) for a cheap first rejection."""
     p = vec(center)
     for c in range(first, last):
         if (p[0] + radius < lo[c, 0] or p[0] - radius > hi[c, 0] or p[1] + radius < lo[c, 1]
@@ -49,6 +54,10 @@ def _scan(center, radius, tris, lo, hi, members, first, last, out_idx, out_dist,
             t = members[c, k]
             if t < 0:
                 break
+            dx, dy, dz = p[0] - spheres[t, 0], p[1] - spheres[t, 1], p[2] - spheres[t, 2]
+            reach = radius + spheres[t, 3]
+            if dx * dx + dy * dy + dz * dz > reach * reach:
+                continue
             d = norm(sub(closest_point_on_triangle(p, vec(tris[t, 0]), vec(tris[t, 1]), vec(tris[t, 2])), p))
             if d <= radius:
                 out_idx[n], out_dist[n] = t, d
@@ -70,6 +79,8 @@ class Broadphase:
 
     def __init__(self, tris: np.ndarray, tri_offset: np.ndarray):
         self.tris = tris
+        centres = tris.mean(axis=1)
+        self.spheres = np.column_stack([centres, np.linalg.norm(tris - centres[:, None, :], axis=2).max(axis=1)])
         rows, lo, hi, self.first = [], [], [], [0]
         self.objects = []
         for a, b in zip(tri_offset[:-1], tri_offset[1:]):
@@ -86,11 +97,22 @@ class Broadphase:
         self.lo, self.hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
         self._obj_lo = np.array([self.lo[f:l].min(axis=0) for f, l in zip(self.first[:-1], self.first[1:])])
         self._obj_hi = np.array([self.hi[f:l].max(axis=0) for f, l in zip(self.first[:-1], self.first[1:])])
-        self._request = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+        # FCL's own GJK (GST_INDEP) answers sphere-mesh queries faster than libccd here.
+        self._request = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False, gjk_solver_type=fcl.GJKSolverType.GST_INDEP)
+        self._gate = (np.zeros(3), -1.0, [])  # centre, radius and answer of the last FCL query
         self._idx = np.empty(len(tris), dtype=np.int64)
         self._dist = np.empty(len(tris))
 
     def objects_near(self, center: np.ndarray, radius: float) -> list[int]:
+        """The objects whose surface may be within ``radius`` of ``center`` (a superset)."""
+        c, r, near = self._gate
+        if np.linalg.norm(center - c) + radius <= r:
+            return near
+        near = self._fcl_near(center, radius + GATE_SLACK)
+        self._gate = (center.copy(), radius + GATE_SLACK, near)
+        return near
+
+    def _fcl_near(self, center: np.ndarray, radius: float) -> list[int]:
         """The objects whose surface FCL finds within ``radius`` of ``center``."""
         boxed = np.all((self._obj_lo <= center + radius) & (self._obj_hi >= center - radius), axis=1)
         probe = fcl.CollisionObject(fcl.Sphere(radius), fcl.Transform(center))
@@ -105,5 +127,5 @@ class Broadphase:
         """(indices, distances (m)) of every triangle within ``radius`` of ``center``."""
         n = 0
         for i in self.objects_near(center, radius):
-            n = _scan(center, radius, self.tris, self.lo, self.hi, self.members, self.first[i], self.first[i + 1], self._idx, self._dist, n)
+            n = _scan(center, radius, self.tris, self.spheres, self.lo, self.hi, self.members, self.first[i], self.first[i + 1], self._idx, self._dist, n)
         return self._idx[:n].copy(), self._dist[:n].copy()
