@@ -96,7 +96,8 @@ class ServoConfig:
     passivity: bool = setting(False, doc="time-domain passivity controller (Hannaford & Ryu 2002)")
     ring_size: int = setting(1 << 16, ge=1024, le=1 << 24, doc="tick records held for the edge")
     sched_fifo: bool = setting(False, doc="run the loop thread SCHED_FIFO (needs permission)")
-    cpu: int = setting(-1, ge=-1, le=1023, doc="pin the loop thread to this CPU; -1 leaves it free")
+    pin: bool = setting(True, doc="pin the loop thread to one CPU and keep the other threads off it")
+    cpu: int = setting(-1, ge=-1, le=1023, doc="the CPU to pin to; -1: the last one available")
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from .drivers import driver_class
 from .errors import ConfigError
 from .rendering.safety import safety_params
 from .scene import load_scene
+from .servo import clock
 from .servo import loop as L
 from .servo.edge import Edge, Sink, Stats
 from .servo.feed import SceneFeed
@@ -93,8 +94,11 @@ class Server:
     def _loop(self) -> None:
         c = self.config.servo
         try:
-            if c.cpu >= 0:
-                os.sched_setaffinity(0, {c.cpu})
+            if self.servo_cpu is not None:
+                try:
+                    os.sched_setaffinity(0, {self.servo_cpu})  # this thread only: affinity is per thread
+                except OSError as e:
+                    self.warnings.append(f"could not pin the loop to CPU {self.servo_cpu}: {e}")
             if c.sched_fifo:
                 try:
                     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
@@ -106,7 +110,21 @@ class Server:
 
     # -- lifecycle -----------------------------------------------------------------------------
 
+    @property
+    def servo_cpu(self) -> int | None:
+        """The CPU the loop is pinned to, or None."""
+        return self.pinned_cpu(self.config)
+
+    @staticmethod
+    def pinned_cpu(config: Config) -> int | None:
+        c = config.servo
+        cpus = sorted(os.sched_getaffinity(0))
+        if not c.pin or len(cpus) < 2:
+            return None
+        return c.cpu if c.cpu >= 0 else cpus[-1]
+
     def start(self, duration_s: float | None = None) -> None:
+        clock.SERVO_CPU[:] = [] if self.servo_cpu is None else [self.servo_cpu]
         if duration_s is not None:
             self.control[L.CT_MAX_TICKS] = int(round(duration_s * 1e9 / self.period_ns))
         self.compile()

@@ -11,6 +11,7 @@ compute per tick, scene-thread refresh rate, ring records dropped.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import replace
 
@@ -36,6 +37,22 @@ def bare_loop(period_ns, ticks, spin_ns, errors):
         now = wait_until(deadline, spin_ns, ts)
         errors[i] = now - deadline
         deadline = next_deadline(deadline, now, period_ns)
+
+
+def _bare_block(config: Config, period: int, ticks: int, spin: int) -> np.ndarray:
+    """The bare loop on a thread placed as the servo's would be (same CPU pinning)."""
+    errors = np.empty(ticks, dtype=np.int64)
+    cpu = Server.pinned_cpu(config)
+
+    def body():
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+        bare_loop(period, ticks, spin, errors)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    return errors
 
 
 def timing(errors_ns: np.ndarray, period_ns: int) -> dict:
@@ -102,9 +119,7 @@ def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) 
         compute99.append(summary["compute_us"]["p99"])
         refresh.append(summary["refresh_hz"])
         dropped += summary["dropped_records"]
-        bare = np.empty(int(block_s * rate_hz), dtype=np.int64)
-        bare_loop(period, len(bare), spin, bare)
-        bare_err.append(bare)
+        bare_err.append(_bare_block(cfg, period, int(block_s * rate_hz), spin))
     servo, floor = timing(np.concatenate(servo_err), period), timing(np.concatenate(bare_err), period)
     return {
         "rate_hz": rate_hz,
@@ -133,7 +148,7 @@ def run(config: Config, args) -> dict:
     if getattr(args, "scheduling", False):
         result["scheduling_1kHz"] = {
             name: compare(replace(config, servo=replace(config.servo, **kw)), scene, 1000.0, 1 if quick else 2, s1)
-            for name, kw in (("default", {}), ("pinned_cpu1", {"cpu": 1}), ("sched_fifo", {"sched_fifo": True}),
-                             ("fifo_and_pinned", {"sched_fifo": True, "cpu": 1}))
+            for name, kw in (("pinned (default)", {}), ("not_pinned", {"pin": False}),
+                             ("sched_fifo_pinned", {"sched_fifo": True}), ("sched_fifo_not_pinned", {"sched_fifo": True, "pin": False}))
         }  # fmt: skip
     return result

@@ -80,12 +80,21 @@ def wait_until(deadline_ns, spin_ns, ts):
 HELPER_NICENESS = 5
 
 
+#: The CPU the servo thread is pinned to, if any: helper threads keep off it.
+SERVO_CPU: list[int] = []
+
+
 def yield_to_servo() -> None:
-    """Lower the calling thread's scheduling priority (Linux: niceness is per thread)."""
+    """Lower the calling thread's scheduling priority (Linux: niceness is per thread) and, when
+    the servo is pinned, keep the thread off the servo's CPU."""
     try:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), HELPER_NICENESS)
+        if SERVO_CPU:
+            others = os.sched_getaffinity(0) - set(SERVO_CPU)
+            if others:
+                os.sched_setaffinity(0, others)
     except (OSError, AttributeError):
-        pass  # not permitted or not Linux: keep the default priority
+        pass  # not permitted or not Linux: keep the defaults
 
 
 @njit(cache=True, nogil=True)
