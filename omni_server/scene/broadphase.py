@@ -20,6 +20,7 @@ from numba import njit
 from ..rendering.geometry import closest_point_on_triangle, norm, sub, vec
 
 CLUSTER = 16
+GROUP = 32  # clusters per group: a second level of boxes, so a query skips most clusters unseen
 #: FCL's answer for a sphere this much larger than asked stays valid while the queries stay inside
 #: it (m): the proxy moves a fraction of a millimetre per refresh, so FCL runs now and then.
 GATE_SLACK = 0.05
@@ -41,28 +42,62 @@ def _morton(points: np.ndarray) -> np.ndarray:
     return spread(q[:, 0]) | (spread(q[:, 1]) << 1) | (spread(q[:, 2]) << 2)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _misses(p, radius, lo, hi, i):
+    """Whether the sphere (p, radius) misses box i of (lo, hi)."""
+    return (p[0] + radius < lo[i, 0] or p[0] - radius > hi[i, 0] or p[1] + radius < lo[i, 1]
+            or p[1] - radius > hi[i, 1] or p[2] + radius < lo[i, 2] or p[2] - radius > hi[i, 2])  # fmt: skip
+
+
 @njit(cache=True, nogil=True)
-def _scan(center, radius, tris, spheres, lo, hi, members, first, last, out_idx, out_dist, n):
+def _scan(center, radius, tris, spheres, lo, hi, glo, ghi, members, first, last, out_idx, out_dist, n):
     """Append to out_* the triangles of clusters first..last-1 within radius of center; returns the
-    count. ``spheres`` (T, 4) bound each triangle (centre, radius) for a cheap first rejection."""
+    count. Groups of GROUP clusters have boxes (glo, ghi) too; ``spheres`` (T, 4) bound each
+    triangle (centre, radius) for a cheap rejection before the exact distance."""
     p = vec(center)
-    for c in range(first, last):
-        if (p[0] + radius < lo[c, 0] or p[0] - radius > hi[c, 0] or p[1] + radius < lo[c, 1]
-                or p[1] - radius > hi[c, 1] or p[2] + radius < lo[c, 2] or p[2] - radius > hi[c, 2]):  # fmt: skip
+    for g in range(first // GROUP, (last + GROUP - 1) // GROUP):
+        if _misses(p, radius, glo, ghi, g):
             continue
-        for k in range(members.shape[1]):
-            t = members[c, k]
-            if t < 0:
-                break
-            dx, dy, dz = p[0] - spheres[t, 0], p[1] - spheres[t, 1], p[2] - spheres[t, 2]
-            reach = radius + spheres[t, 3]
-            if dx * dx + dy * dy + dz * dz > reach * reach:
-                continue
-            d = norm(sub(closest_point_on_triangle(p, vec(tris[t, 0]), vec(tris[t, 1]), vec(tris[t, 2])), p))
-            if d <= radius:
-                out_idx[n], out_dist[n] = t, d
-                n += 1
+        for c in range(max(first, g * GROUP), min(last, (g + 1) * GROUP)):
+            if not _misses(p, radius, lo, hi, c):
+                n = _cluster(p, radius, tris, spheres, members, c, out_idx, out_dist, n)
     return n
+
+
+@njit(cache=True, nogil=True)
+def _cluster(p, radius, tris, spheres, members, c, out_idx, out_dist, n):
+    for k in range(members.shape[1]):
+        t = members[c, k]
+        if t < 0:
+            break
+        dx, dy, dz = p[0] - spheres[t, 0], p[1] - spheres[t, 1], p[2] - spheres[t, 2]
+        reach = radius + spheres[t, 3]
+        if dx * dx + dy * dy + dz * dz > reach * reach:
+            continue
+        d = norm(sub(closest_point_on_triangle(p, vec(tris[t, 0]), vec(tris[t, 1]), vec(tris[t, 2])), p))
+        if d <= radius:
+            out_idx[n], out_dist[n] = t, d
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def take_nearest(idx, dist, n, capacity, tris, normals, tri_obj, two_sided, o_tris, o_normals, o_obj, o_two):
+    """Copy the (at most ``capacity``) nearest of the n found triangles into the o_* buffers.
+    Returns (count, radius): when some were left out, the radius shrinks to the nearest of them,
+    and ties with it go too, so every triangle nearer than the radius is there."""
+    radius = np.inf
+    order = np.argsort(dist[:n])
+    if n > capacity:
+        radius = dist[order[capacity]]
+    k = 0
+    for j in range(min(n, capacity)):
+        if dist[order[j]] >= radius:
+            break
+        t = idx[order[j]]
+        o_tris[k], o_normals[k], o_obj[k], o_two[k] = tris[t], normals[t], tri_obj[t], two_sided[t]
+        k += 1
+    return k, radius
 
 
 def _bvh(tris: np.ndarray) -> fcl.CollisionObject:
@@ -75,10 +110,12 @@ def _bvh(tris: np.ndarray) -> fcl.CollisionObject:
 
 
 class Broadphase:
-    """Per object: an FCL BVH and Morton-ordered triangle clusters of ``tris`` (T, 3, 3) m."""
+    """Per object: an FCL BVH and Morton-ordered triangle clusters of a scene's triangle arrays
+    (``tris`` (T, 3, 3) m and the per-triangle rows of rendering/layout.py)."""
 
-    def __init__(self, tris: np.ndarray, tri_offset: np.ndarray):
+    def __init__(self, tris: np.ndarray, tri_offset: np.ndarray, normals: np.ndarray, tri_obj: np.ndarray, two_sided: np.ndarray):
         self.tris = tris
+        self._normals, self._tri_obj, self._two_sided = normals, tri_obj, two_sided
         centres = tris.mean(axis=1)
         self.spheres = np.column_stack([centres, np.linalg.norm(tris - centres[:, None, :], axis=2).max(axis=1)])
         rows, lo, hi, self.first = [], [], [], [0]
@@ -95,6 +132,9 @@ class Broadphase:
             self.first.append(len(rows))
         self.members = np.array(rows, dtype=np.int64).reshape(-1, CLUSTER)
         self.lo, self.hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+        groups = range(0, len(self.lo), GROUP)
+        self.glo = np.array([self.lo[g : g + GROUP].min(axis=0) for g in groups]).reshape(-1, 3)
+        self.ghi = np.array([self.hi[g : g + GROUP].max(axis=0) for g in groups]).reshape(-1, 3)
         self._obj_lo = np.array([self.lo[f:l].min(axis=0) for f, l in zip(self.first[:-1], self.first[1:])])
         self._obj_hi = np.array([self.hi[f:l].max(axis=0) for f, l in zip(self.first[:-1], self.first[1:])])
         # FCL's own GJK (GST_INDEP) answers sphere-mesh queries faster than libccd here.
@@ -123,9 +163,18 @@ class Broadphase:
                 near.append(int(i))
         return near
 
-    def near(self, center: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-        """(indices, distances (m)) of every triangle within ``radius`` of ``center``."""
+    def _found(self, center: np.ndarray, radius: float) -> int:
+        """Scan; the n triangles found are in self._idx[:n], their distances in self._dist[:n]."""
         n = 0
         for i in self.objects_near(center, radius):
-            n = _scan(center, radius, self.tris, self.spheres, self.lo, self.hi, self.members, self.first[i], self.first[i + 1], self._idx, self._dist, n)
-        return self._idx[:n].copy(), self._dist[:n].copy()
+            n = _scan(center, radius, self.tris, self.spheres, self.lo, self.hi, self.glo, self.ghi, self.members,
+                      self.first[i], self.first[i + 1], self._idx, self._dist, n)  # fmt: skip
+        return n
+
+    def fill(self, center: np.ndarray, radius: float, tris, normals, tri_obj, two_sided) -> tuple[int, float]:
+        """Copy the triangles within ``radius`` (the nearest ones, up to the buffers' length) into
+        the buffers; returns (count, radius covered)."""
+        n = self._found(center, radius)
+        k, r = take_nearest(self._idx, self._dist, n, len(tris), self.tris, self._normals, self._tri_obj, self._two_sided,
+                            tris, normals, tri_obj, two_sided)  # fmt: skip
+        return k, min(radius, r)

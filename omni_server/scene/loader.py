@@ -133,7 +133,7 @@ def load_scene_text(text: str, source: str, base_dir: Path, device: DeviceConfig
         objects=objects,
         effects=effects,
         waypoints=None if head["waypoints"] is None else _frozen(head["waypoints"]),
-        broadphase=Broadphase(arrays["tris"], arrays["tri_offset"]),
+        broadphase=Broadphase(arrays["tris"], arrays["tri_offset"], arrays["normals"], arrays["tri_obj"], arrays["two_sided"]),
         **arrays,
     )
 

@@ -43,17 +43,8 @@ class LocalQuery:
     def fill(self, center, radius: float, out: LocalGeometry) -> int:
         """Write the triangles within ``radius`` of ``center`` into ``out``; returns the count."""
         center = np.asarray(center, dtype=np.float64)
-        idx, dist = self.scene.broadphase.near(center, radius)
-        out.truncated = len(idx) > out.capacity
-        if out.truncated:
-            # Keep the nearest; the cover shrinks to the nearest one left out, so it stays honest.
-            order = np.argsort(dist, kind="stable")
-            radius = float(dist[order[out.capacity]])
-            idx = idx[order[: out.capacity]]
-            idx = idx[dist[order[: out.capacity]] < radius]  # ties with the one left out go too
-        n = len(idx)
-        s = self.scene
-        out.tris[:n], out.normals[:n], out.tri_obj[:n], out.two_sided[:n] = s.tris[idx], s.normals[idx], s.tri_obj[idx], s.two_sided[idx]
-        out.cover[COVER_CENTER : COVER_CENTER + 3], out.cover[COVER_RADIUS] = center, radius
+        n, covered = self.scene.broadphase.fill(center, radius, out.tris, out.normals, out.tri_obj, out.two_sided)
+        out.truncated = covered < radius
+        out.cover[COVER_CENTER : COVER_CENTER + 3], out.cover[COVER_RADIUS] = center, covered
         out.count = n
         return n
