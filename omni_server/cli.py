@@ -14,7 +14,7 @@ from pathlib import Path
 
 from . import __version__
 from .config import Config, load_config
-from .errors import OmniError
+from .errors import ConfigError, OmniError
 
 
 def _common(parser: argparse.ArgumentParser, suppress: bool) -> None:
@@ -50,6 +50,10 @@ def _cmd_run(config: Config, args) -> int:
     from .server import Server
 
     server = Server(config, config_dir=Path(args.config).resolve().parent if args.config else None)
+    if config.zenoh.enabled:
+        from .transport.bridge import ZenohBridge
+
+        server.attach(ZenohBridge(server, config.zenoh))
     summary = server.run(duration_s=args.duration, launched=args.launched)
     print("loop stats: " + json.dumps(summary))
     return 0
@@ -59,6 +63,71 @@ def _run_overrides(args) -> list[str]:
     """The run command's shorthands, as --set overrides (they win over --set)."""
     pairs = {"scene": "scene.path", "driver": "driver.kind", "script": "driver.script", "operator": "driver.operator", "rate": "servo.rate_hz"}
     return [f"{key}={json.dumps(getattr(args, name))}" for name, key in pairs.items() if getattr(args, name, None) is not None]
+
+
+def _client(config: Config, args):
+    from .client import Client
+
+    zc = config.zenoh
+    connect = args.connect or (zc.connect[0] if zc.connect else zc.listen[0])
+    return Client(connect, zc.prefix, zc.device)
+
+
+def _cmd_echo(config: Config, args) -> int:
+    from .transport import wire
+
+    with _client(config, args) as client:
+        key = client.key[args.topic]
+        every = 1.0 / args.rate if args.rate else 0.0
+        last = [0.0]
+        count = [0]
+
+        def show(sample):
+            now = time.monotonic()
+            if now - last[0] < every:
+                return
+            last[0] = now
+            print(f"{key}: {_describe(args.topic, bytes(sample.payload), wire)}", flush=True)
+            count[0] += 1
+
+        sub = client.session.declare_subscriber(key, show)
+        deadline = time.monotonic() + args.duration if args.duration else None
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                time.sleep(0.05)
+                if args.count and count[0] >= args.count:
+                    break
+        finally:
+            sub.undeclare()
+    return 0
+
+
+def _describe(topic: str, payload: bytes, wire) -> str:
+    """One line for a message: decoded fields for the binary topics, the JSON as it is otherwise."""
+    decoders = {"state": (wire.MAGIC_STATE, wire.STATE), "joint_states": (wire.MAGIC_JOINTS, wire.JOINTS), "pose": (wire.MAGIC_POSE, wire.POSE)}
+    if topic not in decoders:
+        return payload.decode("utf-8", "replace")
+    msg = wire.header_ok(payload, *decoders[topic])
+    body = msg["record"] if topic == "state" else msg
+    fields = [n for n in body.dtype.names if n not in ("magic", "version", "flags")]
+    return json.dumps({n: (body[n].tolist() if hasattr(body[n], "tolist") else body[n]) for n in fields}
+                      | {"replay": bool(msg["flags"] & wire.FLAG_REPLAY)})  # fmt: skip
+
+
+def _cmd_send_force(config: Config, args) -> int:
+    with _client(config, args) as client:
+        print(json.dumps(client.send_force([args.fx, args.fy, args.fz], ttl=args.ttl)))
+    return 0
+
+
+def _cmd_load_scene(config: Config, args) -> int:
+    with _client(config, args) as client:
+        try:
+            text = Path(args.file).read_text(encoding="utf-8")
+        except OSError as e:
+            raise ConfigError(args.file, "", f"cannot read: {e}") from None
+        print(json.dumps(client.load_scene(text)))
+    return 0
 
 
 def _cmd_bench(config: Config, args) -> int:
@@ -90,6 +159,26 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--rate", type=float, help="servo rate in Hz, 500 to 4000 (sets servo.rate_hz)")
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
     run.set_defaults(handler=_cmd_run)
+
+    def client_command(name, help_text, handler):
+        sub = commands.add_parser(name, help=help_text)
+        sub.add_argument("--connect", help="zenoh endpoint of the server (default: from [zenoh])")
+        sub.set_defaults(handler=handler)
+        return sub
+
+    from .transport.bridge import TOPICS
+
+    echo = client_command("echo", "print a topic's messages, decoded", _cmd_echo)
+    echo.add_argument("topic", nargs="?", default="state", choices=[t for t in TOPICS if not t.startswith("cmd")])
+    echo.add_argument("--rate", type=float, default=2.0, help="print at most this often (Hz; 0: every message)")
+    echo.add_argument("--duration", type=float, help="stop after S seconds")
+    echo.add_argument("--count", type=int, help="stop after N messages")
+    sf = client_command("send-force", "add a force to the rendered force for a while", _cmd_send_force)
+    for axis in ("fx", "fy", "fz"):
+        sf.add_argument(axis, type=float, help=f"{axis[1]} component (N)")
+    sf.add_argument("--ttl", type=float, default=0.5, help="how long it lasts (s)")
+    ls = client_command("load-scene", "replace the running server's scene", _cmd_load_scene)
+    ls.add_argument("file", help="scene TOML file")
 
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))

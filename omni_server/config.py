@@ -124,6 +124,35 @@ class SceneConfig:
 
 
 @dataclass(frozen=True)
+class ZenohConfig:
+    """``[zenoh]``: how the server meets its clients. Loopback only unless told otherwise."""
+
+    enabled: bool = setting(True, doc="publish over zenoh and accept commands")
+    prefix: str = setting("omni", doc="first part of every key expression")
+    device: str = setting("omni0", doc="this device's name in key expressions")
+    mode: str = setting("peer", choices=("peer", "client", "router"), doc="zenoh session mode")
+    listen: tuple[str, ...] = setting(("tcp/127.0.0.1:7447",), doc="endpoints to listen on")
+    connect: tuple[str, ...] = setting((), doc="endpoints to connect to (e.g. a router)")
+    multicast_scouting: bool = setting(False, doc="discover peers by multicast (off: loopback stays private)")
+    config_file: str = setting("", doc="a standard zenoh json5 config (routers, TLS, access control); overrides the above")
+    stats_hz: float = setting(10.0, gt=0.0, le=100.0, doc="rate of the stats topic (Hz)")
+
+    def problems(self) -> list[tuple[str, str]]:
+        bad = [(k, "must not be empty, start or end with '/', or hold wildcards") for k in ("prefix", "device")
+               if not getattr(self, k) or getattr(self, k).startswith("/") or getattr(self, k).endswith("/")
+               or any(c in getattr(self, k) for c in "*$?#")]  # fmt: skip
+        return bad
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """``[control]``: what remote clients may change."""
+
+    allow_remote: bool = setting(False, doc="accept force, scene and parameter commands over zenoh")
+    force_ttl_max: float = setting(1.0, gt=0.0, le=10.0, doc="longest a remote force may last (s)")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one attribute per TOML table."""
 
@@ -131,6 +160,8 @@ class Config:
     servo: ServoConfig = field(default_factory=ServoConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -219,6 +250,11 @@ def _coerce(value, kind, meta, key: str, source: str):
         raise ConfigError(source, key, reason)
 
     origin = typing.get_origin(kind)
+    if origin is tuple and typing.get_args(kind)[-1] is Ellipsis:
+        item = typing.get_args(kind)[0]
+        if not isinstance(value, (list, tuple)):
+            fail(f"must be a list, got {value!r}")
+        return tuple(_coerce(v, item, {}, key, source) for v in value)
     if origin is tuple:
         items = typing.get_args(kind)
         if not isinstance(value, (list, tuple)) or len(value) != len(items):

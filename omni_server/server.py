@@ -21,9 +21,10 @@ from . import faults
 from . import kinematics as kin
 from .config import Config
 from .drivers import driver_class
-from .errors import ConfigError
-from .rendering.safety import safety_params
-from .scene import load_scene
+from .errors import ConfigError, SceneError
+from .rendering.layout import MAT_DAMPING, MAT_DYNAMIC_FRICTION, MAT_STATIC_FRICTION, MAT_STIFFNESS
+from .rendering.safety import SP_MAX_FORCE, safety_params
+from .scene import load_scene, load_scene_text
 from .servo import clock
 from .servo import loop as L
 from .servo.edge import Edge, Sink, Stats
@@ -31,6 +32,8 @@ from .servo.feed import SceneFeed
 from .servo.shared import GeometryExchange, Ring
 
 REPO = Path(__file__).resolve().parents[1]
+MATERIAL_COLUMNS = {"stiffness": MAT_STIFFNESS, "damping": MAT_DAMPING, "static_friction": MAT_STATIC_FRICTION,
+                    "dynamic_friction": MAT_DYNAMIC_FRICTION}  # fmt: skip
 
 
 def resolve(path: str, config_dir: Path | None) -> Path:
@@ -73,10 +76,22 @@ class Server:
         self.feed = SceneFeed(self.scene, self.exchange, self.feedback, config.scene.local_radius, config.scene.refresh_hz)
         self.stats = Stats()
         self.edge = Edge(self.ring, self.control, [self.stats, *sinks])
+        # Threads made from here on (zenoh's, the feed, the edge, child processes) inherit the
+        # creating thread's CPU affinity: keep them all off the servo's CPU.
+        self._affinity = os.sched_getaffinity(0)
+        self.servo_cpu = self.pinned_cpu(config)
+        if self.servo_cpu is not None:
+            os.sched_setaffinity(0, self._affinity - {self.servo_cpu})
         self.ticks = 0
+        self.attachments: list = []  # things with start() and close(), e.g. the zenoh bridge
         self.warnings: list[str] = []
         self.loop_error: BaseException | None = None
         self._thread = threading.Thread(target=self._loop, name="omni-servo", daemon=True)
+
+    def attach(self, sink_and_service) -> None:
+        """Add an edge sink that also has start() and close() (a publisher, a recorder)."""
+        self.edge.add_sink(sink_and_service)
+        self.attachments.append(sink_and_service)
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -110,13 +125,9 @@ class Server:
 
     # -- lifecycle -----------------------------------------------------------------------------
 
-    @property
-    def servo_cpu(self) -> int | None:
-        """The CPU the loop is pinned to, or None."""
-        return self.pinned_cpu(self.config)
-
     @staticmethod
     def pinned_cpu(config: Config) -> int | None:
+        """The CPU the loop will be pinned to, or None."""
         c = config.servo
         cpus = sorted(os.sched_getaffinity(0))
         if not c.pin or len(cpus) < 2:
@@ -132,6 +143,8 @@ class Server:
         self.feed.start()
         self.edge.start()
         self._thread.start()
+        for a in self.attachments:
+            a.start()
 
     def request_stop(self) -> None:
         """Ask the loop to ramp the force out and stop."""
@@ -149,8 +162,11 @@ class Server:
         self.request_stop()
         self.wait(10.0)
         self.edge.stop()
+        for a in self.attachments:
+            a.close()
         self.feed.stop()
         self.driver.close()
+        os.sched_setaffinity(0, self._affinity)
         return self.summary()
 
     def summary(self) -> dict:
@@ -165,6 +181,54 @@ class Server:
         if self.warnings:
             s["warnings"] = self.warnings
         return s
+
+    # -- commands (from any thread) -----------------------------------------------------------
+
+    def apply_force(self, force, ttl: float) -> None:
+        """Add ``force`` (3,) N to the rendered force for ``ttl`` s; the safety kernel still clamps."""
+        ctl = self.control
+        ctl[L.CT_EXT_EXPIRY_NS] = 0.0  # never a moment with the new force and the old expiry
+        ctl[L.CT_EXT_FORCE : L.CT_EXT_FORCE + 3] = force
+        ctl[L.CT_EXT_EXPIRY_NS] = clock.python_monotonic_ns() + ttl * 1e9
+
+    def load_scene_text(self, text: str, source: str = "<remote scene>"):
+        """Check a scene given as TOML text and swap it in at the next refresh; returns it."""
+        base = Path(self.scene.source).parent if Path(self.scene.source).exists() else Path.cwd()
+        scene = load_scene_text(text, source, base, self.config.device)
+        if len(scene.objects) > self.exchange.max_objects or len(scene.effects) > self.exchange.max_effects:
+            raise SceneError(source, None, None, f"at most {self.exchange.max_objects} objects and {self.exchange.max_effects} effects fit this server")
+        self.feed.swap(scene)
+        self.scene = scene
+        return scene
+
+    def set_params(self, max_force: float | None = None, materials: dict | None = None) -> dict:
+        """Lower the force limit (never above the device's) and change materials by object name."""
+        device = self.config.device
+        rows = np.array(self.feed.materials, copy=True)
+        names = {o.name: i for i, o in enumerate(self.scene.objects)}
+        for name, change in (materials or {}).items():
+            if name not in names:
+                raise ConfigError("params", f"materials.{name}", f"no object {name!r} in scene {self.scene.name!r}")
+            if not isinstance(change, dict):
+                raise ConfigError("params", f"materials.{name}", "must be an object of material fields")
+            row = rows[names[name]]
+            for key, value in change.items():
+                column = MATERIAL_COLUMNS.get(key)
+                if column is None:
+                    raise ConfigError("params", f"materials.{name}.{key}", f"unknown field (expected: {', '.join(MATERIAL_COLUMNS)})")
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                    raise ConfigError("params", f"materials.{name}.{key}", f"must be a finite number >= 0, got {value!r}")
+                row[column] = value
+            if not 0 < row[0] <= device.max_stiffness:
+                raise ConfigError("params", f"materials.{name}.stiffness", f"must be in (0, {device.max_stiffness}] N/m")
+            if row[3] > row[2]:
+                raise ConfigError("params", f"materials.{name}.dynamic_friction", "must not exceed static_friction")
+        if max_force is not None and not 0 < max_force <= device.max_force:
+            raise ConfigError("params", "max_force", f"must be in (0, {device.max_force}] N, got {max_force}")
+        if max_force is not None:
+            self.safety[SP_MAX_FORCE] = max_force
+        self.feed.set_materials(rows)
+        return {"max_force": float(self.safety[SP_MAX_FORCE]), "materials": {n: rows[i].tolist() for n, i in names.items()}}
 
     # -- the daemon ----------------------------------------------------------------------------
 

@@ -37,7 +37,12 @@ class SceneFeed:
 
     def _install(self, scene) -> None:
         self.scene, self.query = scene, LocalQuery(scene, self.exchange.capacity)
+        self.materials = scene.materials
         self.version += 1
+
+    def set_materials(self, materials: np.ndarray) -> None:
+        """New material rows for the current scene; they reach the loop with the next refresh."""
+        self.materials = materials
 
     def swap(self, scene) -> None:
         """Replace the scene; takes effect at the next refresh."""
@@ -57,7 +62,7 @@ class SceneFeed:
                 self._install(self._pending)
                 self._pending = None
         self.query.fill(self.feedback[FB_PROXY : FB_PROXY + 3].copy(), self.margin, self.local)
-        self.exchange.publish(self.local, self.scene.materials, self.scene.effects_array, self.version, python_monotonic_ns())
+        self.exchange.publish(self.local, self.materials, self.scene.effects_array, self.version, python_monotonic_ns())
         self.refreshes += 1
 
     def start(self) -> None:

@@ -1,0 +1,206 @@
+"""The server's zenoh side: an edge sink that publishes every tick, plus liveliness, info and commands.
+
+Keys (``<prefix>/<device>/...``, mirroring the ROS Omni drivers): ``state`` (every tick, the full
+record), ``joint_states`` and ``pose`` (every tick), ``button`` and ``contact`` (on change, JSON),
+``stats`` (JSON, ``stats_hz``), ``alive`` (a liveliness token), ``info`` (a queryable). Commands,
+refused unless ``[control] allow_remote``: ``force_feedback`` (put or get), ``cmd/scene`` and
+``cmd/params`` (get, answered with the result or the reason for refusing).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+
+import numpy as np
+import zenoh
+
+from .. import __version__, faults
+from ..config import ZenohConfig
+from ..errors import OmniError
+from . import wire
+
+log = logging.getLogger("omni_server.transport")
+
+TOPICS = ("state", "joint_states", "pose", "button", "contact", "stats", "alive", "info",
+          "force_feedback", "cmd/scene", "cmd/params")  # fmt: skip
+
+
+def session_config(zc: ZenohConfig, *, listen: bool) -> zenoh.Config:
+    """The zenoh config: the json5 file if one is given, else the loopback-only defaults."""
+    if zc.config_file:
+        return zenoh.Config.from_file(zc.config_file)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(zc.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen) if listen else []))
+    conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    return conf
+
+
+def keys(zc: ZenohConfig) -> dict[str, str]:
+    return {name: f"{zc.prefix}/{zc.device}/{name}" for name in TOPICS}
+
+
+class ZenohBridge:
+    """Publishes the ticks of ``server`` (a ``Server``, or a replay) and serves its commands."""
+
+    def __init__(self, server, zc: ZenohConfig, *, replay: bool = False):
+        self.server, self.zc = server, zc
+        self.key = keys(zc)
+        self.flags = wire.FLAG_REPLAY if replay else 0
+        self.session = zenoh.open(session_config(zc, listen=True))
+        pub = self.session.declare_publisher
+        self.pubs = {name: pub(self.key[name]) for name in ("state", "joint_states", "pose", "button", "contact", "stats")}
+        self._last_buttons: int | None = None
+        self._last_object: int | None = None
+        self._next_stats = 0.0
+        self._window: list[np.ndarray] = []
+        self.rejected = 0
+        self._declared = []
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Announce the device: the liveliness token, info, and the command endpoints."""
+        s = self.session
+        self._declared = [
+            s.liveliness().declare_token(self.key["alive"]),
+            s.declare_queryable(self.key["info"], self._on_info),
+            s.declare_queryable(self.key["force_feedback"], lambda q: self._answer(q, self._force)),
+            s.declare_subscriber(self.key["force_feedback"], lambda sample: self._quiet(sample.payload, self._force)),
+            s.declare_queryable(self.key["cmd/scene"], lambda q: self._answer(q, self._scene)),
+            s.declare_queryable(self.key["cmd/params"], lambda q: self._answer(q, self._params)),
+        ]
+
+    def close(self) -> None:
+        for d in self._declared:
+            d.undeclare()
+        self._declared = []
+        self.session.close()
+
+    # -- publishing (on the edge thread) -------------------------------------------------------
+
+    def __call__(self, batch: np.ndarray) -> None:
+        for name, msgs in (("state", wire.states(batch, self.flags)), ("joint_states", wire.joints(batch, self.flags)),
+                           ("pose", wire.poses(batch, self.flags))):  # fmt: skip
+            pub, raw, size = self.pubs[name], msgs.tobytes(), msgs.dtype.itemsize  # zenoh takes bytes, not views
+            for i in range(len(msgs)):
+                pub.put(raw[i * size : (i + 1) * size])
+        self._changes(batch)
+        self._window.append(batch[["t_ns", "period_error_ns", "flags", "force"]])
+        now = time.monotonic()
+        if now >= self._next_stats:
+            self._next_stats = now + 1.0 / self.zc.stats_hz
+            self._stats()
+
+    def _changes(self, batch: np.ndarray) -> None:
+        for rec in batch:
+            buttons, obj = int(rec["buttons"]), int(rec["object"])
+            if buttons != self._last_buttons:
+                self.pubs["button"].put(wire.to_json({"tick": int(rec["tick"]), "t_ns": int(rec["t_ns"]), "buttons": buttons,
+                                                      "replay": bool(self.flags)}))  # fmt: skip
+                self._last_buttons = buttons
+            if obj != self._last_object:
+                self.pubs["contact"].put(wire.to_json({
+                    "tick": int(rec["tick"]), "t_ns": int(rec["t_ns"]), "object": self._object_name(obj),
+                    "point": rec["proxy"].tolist(), "normal": rec["normal"].tolist(), "force": rec["force"].tolist(),
+                    "replay": bool(self.flags),
+                }))  # fmt: skip
+                self._last_object = obj
+
+    def _object_name(self, obj: int):
+        objects = self.server.scene.objects
+        return objects[obj].name if 0 <= obj < len(objects) else None
+
+    def _stats(self) -> None:
+        w = np.concatenate(self._window) if self._window else None
+        self._window = []
+        if w is None or len(w) < 2:
+            return
+        period = self.server.period_ns
+        span = (int(w["t_ns"][-1]) - int(w["t_ns"][0])) * 1e-9
+        self.pubs["stats"].put(wire.to_json({
+            "rate_hz": (len(w) - 1) / span if span > 0 else 0.0,
+            "jitter_p99_us": float(np.percentile(np.abs(w["period_error_ns"]), 99)) / 1e3,
+            "overruns": int(np.count_nonzero(w["period_error_ns"] > period)),
+            "dropped": int(self.server.edge.reader.missed),
+            "faults": faults.describe(int(np.bitwise_or.reduce(w["flags"]))),
+            "max_force_n": float(np.linalg.norm(w["force"], axis=1).max()),
+            "rejected_commands": self.rejected,
+            "replay": bool(self.flags),
+        }))  # fmt: skip
+
+    # -- info and commands (on zenoh's threads) ------------------------------------------------
+
+    def info(self) -> dict:
+        server = self.server
+        device = server.config.device
+        return {
+            "software": f"omni_server {__version__}",
+            "wire_version": wire.VERSION,
+            "replay": bool(self.flags),
+            "device": {"model": device.model, "label": device.device_model.label, "max_force": float(server.safety[0]),
+                       "max_stiffness": device.max_stiffness, "max_damping": device.max_damping},
+            "rate_hz": 1e9 / server.period_ns,
+            "keys": self.key,
+            "scene": server.scene.summary(),
+            "config": dataclasses.asdict(server.config),
+            "remote_control": server.config.control.allow_remote,
+        }  # fmt: skip
+
+    def _on_info(self, query) -> None:
+        query.reply(self.key["info"], wire.to_json(self.info()))
+
+    def _answer(self, query, command) -> None:
+        """Run a command from a get; reply with its result or the reason it was refused."""
+        try:
+            result = command(bytes(query.payload) if query.payload is not None else b"")
+        except (wire.WireError, OmniError) as e:
+            self.rejected += 1
+            log.warning("refused %s: %s", query.key_expr, e)
+            query.reply_err(wire.to_json({"ok": False, "error": str(e)}))
+            return
+        query.reply(query.key_expr, wire.to_json({"ok": True, **result}))
+
+    def _quiet(self, payload, command) -> None:
+        """Run a command from a put: there is nobody to answer, so a refusal is logged and counted."""
+        try:
+            command(bytes(payload))
+        except (wire.WireError, OmniError) as e:
+            self.rejected += 1
+            log.warning("refused a put: %s", e)
+
+    def _check(self, payload: bytes) -> None:
+        if not self.server.config.control.allow_remote:
+            raise wire.WireError("remote control is disabled ([control] allow_remote = false)")
+        if len(payload) > wire.MAX_COMMAND_BYTES:
+            raise wire.WireError(f"payload of {len(payload)} bytes exceeds the limit of {wire.MAX_COMMAND_BYTES}")
+
+    def _force(self, payload: bytes) -> dict:
+        self._check(payload)
+        force, ttl = wire.decode_force(payload, float(self.server.safety[0]), self.server.config.control.force_ttl_max)
+        self.server.apply_force(force, ttl)
+        return {"force": force.tolist(), "ttl": ttl}
+
+    def _scene(self, payload: bytes) -> dict:
+        self._check(payload)
+        try:
+            text = payload.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise wire.WireError(f"a scene is TOML text in UTF-8: {e}") from None
+        scene = self.server.load_scene_text(text)
+        return {"scene": scene.summary()}
+
+    def _params(self, payload: bytes) -> dict:
+        self._check(payload)
+        body = wire.decode_json(payload)
+        wire.check_fields(body, {"version", "max_force", "materials"})
+        max_force = wire.number(body["max_force"], "max_force") if "max_force" in body else None
+        materials = body.get("materials", {})
+        if not isinstance(materials, dict):
+            raise wire.WireError("materials must be an object of object name -> {stiffness, damping, static_friction, dynamic_friction}")
+        return self.server.set_params(max_force=max_force, materials=materials)
+

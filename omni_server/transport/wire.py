@@ -1,0 +1,152 @@
+"""The wire format (docs/wire-format.md): little-endian fixed layouts for the high-rate topics, JSON
+for the low-rate ones. Every binary message starts with an 8-byte header: a 4-byte magic naming
+the message, the format version (u16) and flags (u16).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import numpy as np
+
+from ..servo.record import TICK_DTYPE
+
+VERSION = 1
+HEADER = struct.Struct("<4sHH")
+FLAG_REPLAY = 1  # the message comes from a recording being replayed, not a live device
+FLAG_ORIENTATION = 2  # pose: the quaternion and gimbal angles are measured
+
+MAGIC_STATE = b"OMNS"
+MAGIC_JOINTS = b"OMNJ"
+MAGIC_POSE = b"OMNP"
+MAGIC_FORCE = b"OMNF"
+
+STATE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("record", TICK_DTYPE.newbyteorder("<"))])
+JOINTS = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("tick", "<i8"), ("t_ns", "<i8"),
+                   ("q", "<f8", (3,)), ("qdot", "<f8", (3,)), ("tau", "<f8", (3,))])  # fmt: skip
+POSE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("tick", "<i8"), ("t_ns", "<i8"),
+                 ("position", "<f8", (3,)), ("orientation", "<f8", (4,)), ("gimbal", "<f8", (3,))])  # fmt: skip
+FORCE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("force", "<f8", (3,)), ("ttl", "<f8")])
+
+#: Largest command payload accepted (bytes); a scene's TOML text is the largest there is.
+MAX_COMMAND_BYTES = 1 << 20
+
+
+class WireError(ValueError):
+    """A payload that is not a valid message: the reason is the message."""
+
+
+def header_ok(payload: bytes, magic: bytes, dtype: np.dtype) -> np.void:
+    if len(payload) != dtype.itemsize:
+        raise WireError(f"expected {dtype.itemsize} bytes, got {len(payload)}")
+    msg = np.frombuffer(payload, dtype=dtype, count=1)[0]
+    if msg["magic"] != magic:
+        raise WireError(f"expected magic {magic!r}, got {bytes(msg['magic'])!r}")
+    if msg["version"] != VERSION:
+        raise WireError(f"unsupported wire version {int(msg['version'])} (this server speaks {VERSION})")
+    return msg
+
+
+def batch(records: np.ndarray, dtype: np.dtype, magic: bytes, flags: int) -> np.ndarray:
+    """An array of ``dtype`` messages with their headers filled, one per record."""
+    out = np.zeros(len(records), dtype=dtype)
+    out["magic"], out["version"], out["flags"] = magic, VERSION, flags
+    return out
+
+
+def states(records: np.ndarray, flags: int = 0) -> np.ndarray:
+    out = batch(records, STATE, MAGIC_STATE, flags)
+    out["record"] = records
+    return out
+
+
+def joints(records: np.ndarray, flags: int = 0) -> np.ndarray:
+    out = batch(records, JOINTS, MAGIC_JOINTS, flags)
+    for name in ("tick", "t_ns", "q", "qdot", "tau"):
+        out[name] = records[name]
+    return out
+
+
+def poses(records: np.ndarray, flags: int = 0) -> np.ndarray:
+    """Tip positions; orientation and gimbal angles are NaN unless the driver measures them."""
+    out = batch(records, POSE, MAGIC_POSE, flags)
+    out["tick"], out["t_ns"], out["position"] = records["tick"], records["t_ns"], records["x"]
+    out["orientation"] = out["gimbal"] = np.nan
+    return out
+
+
+def decode_state(payload: bytes) -> tuple[np.void, int]:
+    """(tick record, header flags) from a ``state`` message."""
+    msg = header_ok(payload, MAGIC_STATE, STATE)
+    return msg["record"], int(msg["flags"])
+
+
+def encode_force(force, ttl: float) -> bytes:
+    msg = np.zeros(1, dtype=FORCE)
+    msg["magic"], msg["version"], msg["force"], msg["ttl"] = MAGIC_FORCE, VERSION, force, ttl
+    return msg.tobytes()
+
+
+def decode_force(payload: bytes, max_force: float, max_ttl: float) -> tuple[np.ndarray, float]:
+    """A force command, binary (FORCE) or JSON {"version": 1, "force": [fx, fy, fz], "ttl": s}."""
+    if payload[:4] == MAGIC_FORCE:
+        msg = header_ok(payload, MAGIC_FORCE, FORCE)
+        force, ttl = np.array(msg["force"], dtype=float), float(msg["ttl"])
+    else:
+        body = decode_json(payload)
+        check_fields(body, {"version", "force", "ttl"}, {"force"})
+        force, ttl = np.array(vector(body["force"], "force"), dtype=float), number(body.get("ttl", max_ttl), "ttl")
+    if not np.all(np.isfinite(force)):
+        raise WireError("force must be finite")
+    if np.linalg.norm(force) > max_force:
+        raise WireError(f"|force| = {np.linalg.norm(force):.4g} N exceeds the device limit {max_force} N")
+    if not 0.0 < ttl <= max_ttl:
+        raise WireError(f"ttl must be in (0, {max_ttl}] s, got {ttl}")
+    return force, ttl
+
+
+# --- JSON ------------------------------------------------------------------------------------
+
+
+def decode_json(payload: bytes) -> dict:
+    """A JSON object with a matching "version"."""
+    try:
+        body = json.loads(bytes(payload).decode("utf-8"), parse_constant=_no_constants)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise WireError(f"not a JSON message: {e}") from None
+    if not isinstance(body, dict):
+        raise WireError("expected a JSON object")
+    if body.get("version", VERSION) != VERSION:
+        raise WireError(f"unsupported wire version {body.get('version')!r} (this server speaks {VERSION})")
+    return body
+
+
+def _no_constants(name: str):
+    raise WireError(f"{name} is not a number")
+
+
+def check_fields(body: dict, allowed: set[str], required: set[str] = frozenset()) -> None:
+    unknown = set(body) - allowed
+    if unknown:
+        raise WireError(f"unknown field(s) {', '.join(sorted(unknown))} (expected: {', '.join(sorted(allowed))})")
+    missing = required - set(body)
+    if missing:
+        raise WireError(f"missing field(s) {', '.join(sorted(missing))}")
+
+
+def number(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise WireError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def vector(value, name: str, n: int = 3) -> list[float]:
+    if not isinstance(value, list) or len(value) != n:
+        raise WireError(f"{name} must be a list of {n} numbers, got {value!r}")
+    return [number(v, name) for v in value]
+
+
+def to_json(obj) -> bytes:
+    return json.dumps(obj, separators=(",", ":")).encode()

@@ -1,0 +1,217 @@
+"""Zenoh for real: sessions on loopback, the server and its clients in separate processes."""
+
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from omni_server.client import Client, CommandRefused
+from omni_server.config import load_config
+from omni_server.server import Server
+from omni_server.servo.loop import CT_TICKS
+from omni_server.transport import wire
+from omni_server.transport.bridge import ZenohBridge
+
+from .conftest import ROOT, run_cli
+from .test_servo import Collect
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def server_with_bridge(port, *overrides):
+    config = load_config(None, [f'zenoh.listen=["{endpoint(port)}"]', *overrides])
+    sink = Collect()
+    server = Server(config, sinks=[sink])
+    server.attach(ZenohBridge(server, config.zenoh))
+    return server, sink
+
+
+SUBSCRIBER = textwrap.dedent(
+    """
+    import sys, numpy as np
+    from omni_server.client import Client
+    with Client(sys.argv[1]) as c:
+        got = []
+        it = c.states(timeout=float(sys.argv[3]))
+        print("ready", flush=True)
+        for record, replay in it:
+            got.append(record)
+        np.save(sys.argv[2], np.array(got))
+    """
+)
+
+
+def spawn_python(code, *args):
+    return subprocess.Popen([sys.executable, "-c", code, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_subscriber_in_another_process_gets_every_tick_in_order_and_equal(tmp_path):
+    port = free_port()
+    server, sink = server_with_bridge(port)
+    out = tmp_path / "got.npy"
+    proc = spawn_python(SUBSCRIBER, endpoint(port), out, 3.0)
+    # The subscriber's generator declares on first next(); give it a moment to connect and declare.
+    time.sleep(2.0)
+    server.start(duration_s=10.0)
+    assert server.wait(60)
+    server.stop()
+    proc.communicate(timeout=60)
+    assert proc.returncode == 0
+    got, sent = np.load(out), sink.records
+    assert len(got) >= 0.999 * len(sent), (len(got), len(sent))
+    assert np.all(np.diff(got["tick"]) == 1), "out of order or gaps"
+    mine = sent[np.isin(sent["tick"], got["tick"])]
+    assert mine.tobytes() == got.astype(sent.dtype).tobytes()
+
+
+def test_liveliness_and_info_from_a_server_process():
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "omni_server", "run", "--duration", "6", "--set", f'zenoh.listen=["{endpoint(port)}"]'],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        with Client(endpoint(port)) as client:
+            assert client.wait_alive(60.0)
+            info = client.info()
+            assert info["device"]["model"] == "omni" and info["wire_version"] == wire.VERSION
+            assert info["scene"]["name"] == "default" and info["keys"]["state"] == "omni/omni0/state"
+            assert info["replay"] is False and info["remote_control"] is False
+            proc.wait(timeout=60)
+            assert proc.returncode == 0
+            time.sleep(0.5)
+            assert not client.alive()
+    finally:
+        proc.kill()
+
+
+FORCE_SENDER = textwrap.dedent(
+    """
+    import sys, json
+    from omni_server.client import Client
+    with Client(sys.argv[1]) as c:
+        print(json.dumps(c.send_force([0.0, 0.8, 0.0], ttl=0.3)), flush=True)
+    """
+)
+
+
+def test_a_remote_force_reaches_the_rendered_force_and_expires():
+    port = free_port()
+    server, sink = server_with_bridge(port, "control.allow_remote=true", "driver.script=idle", "servo.ramp_in_s=0")
+    server.start(duration_s=5.0)
+    while server.control[CT_TICKS] < 1500:
+        time.sleep(0.01)
+    proc = spawn_python(FORCE_SENDER, endpoint(port))
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert json.loads(out)["ok"] is True
+    server.wait(60)
+    server.stop()
+    r = sink.records
+    pushed = np.flatnonzero(r["force"][:, 1] > 0.79)
+    assert len(pushed) > 0
+    span_s = (r["t_ns"][pushed[-1]] - r["t_ns"][pushed[0]]) * 1e-9
+    assert 0.25 < span_s <= 0.3, span_s  # active for its ttl, no longer
+    assert np.all(r["force"][pushed[-1] + 5 :, 1] == 0)
+
+
+def test_scene_swap_mid_run_from_the_cli_misses_no_deadline():
+    port = free_port()
+    server, sink = server_with_bridge(port, "control.allow_remote=true")
+    server.start(duration_s=6.0)
+    while server.control[CT_TICKS] < 2000:
+        time.sleep(0.01)
+    r = run_cli("load-scene", ROOT / "scenes" / "thin_plate.toml", "--connect", endpoint(port), timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["scene"]["name"] == "thin_plate"
+    swapped_at = int(server.control[CT_TICKS])
+    server.wait(60)
+    server.stop()
+    assert server.scene.name == "thin_plate" and server.feed.version == 2
+    rec = sink.records
+    window = rec[(rec["tick"] > swapped_at - 500) & (rec["tick"] < swapped_at + 500)]
+    assert np.count_nonzero(window["period_error_ns"] > server.period_ns) == 0
+
+
+@pytest.fixture(scope="module")
+def remote_server():
+    port = free_port()
+    server, sink = server_with_bridge(port, "control.allow_remote=true")
+    server.start()
+    client = Client(endpoint(port))
+    yield server, client, sink
+    client.close()
+    server.stop()
+
+
+BAD = [
+    ("force_feedback", bytes(np.random.default_rng(0).integers(0, 256, 40, dtype=np.uint8)), "not a JSON message"),
+    ("force_feedback", wire.encode_force([0.0, 0.1, 0.0], 0.1).replace(b"\x01\x00", b"\x07\x00", 1), "unsupported wire version 7"),
+    ("force_feedback", b'{"version": 1, "force": [NaN, 0, 0], "ttl": 0.1}', "NaN is not a number"),
+    ("force_feedback", wire.encode_force([1e9, 0.0, 0.0], 0.1), "exceeds the device limit"),
+    ("force_feedback", wire.encode_force([0.1, 0.0, 0.0], 100.0), "ttl must be in"),
+    ("cmd/scene", b"x" * (10 << 20), "exceeds the limit"),
+    ("cmd/scene", b'title = "not a scene"\n', "unknown key"),
+    ("cmd/scene", b"[[object]\nname=", "TOML"),
+    ("cmd/params", b'{"version": 1, "max_force": 9.0}', "max_force"),
+    ("cmd/params", b'{"version": 1, "materials": {"nope": {"stiffness": 1}}}', "no object 'nope'"),
+    ("cmd/params", b'{"version": 2}', "unsupported wire version 2"),
+]
+
+
+@pytest.mark.parametrize("key, payload, reason", BAD, ids=[f"{k}-{r[:20]}" for k, _, r in BAD])
+def test_malformed_commands_are_refused_with_the_reason(remote_server, key, payload, reason):
+    server, client, _ = remote_server
+    before = int(server.control[CT_TICKS])
+    with pytest.raises(CommandRefused, match=reason.replace("(", r"\(").replace("[", r"\[")):
+        client.request(key, payload, timeout=20.0)
+    assert server.running() and server.control[CT_TICKS] > before
+
+
+def test_the_loop_kept_its_rate_through_the_bad_commands(remote_server):
+    server, client, sink = remote_server
+    time.sleep(0.5)
+    rec = sink.records
+    span = (rec["t_ns"][-1] - rec["t_ns"][0]) * 1e-9
+    assert (len(rec) - 1) / span == pytest.approx(1000.0, rel=0.002)
+    assert not np.any(rec["flags"] & (1 << 4))  # no driver errors: the loop never noticed
+    # Good commands still work.
+    assert client.set_params(max_force=2.0, materials={"box": {"stiffness": 300.0}})["max_force"] == 2.0
+    assert server.safety[0] == 2.0
+
+
+def test_commands_are_refused_unless_remote_control_is_allowed():
+    port = free_port()
+    server, _ = server_with_bridge(port)
+    server.start()
+    try:
+        with Client(endpoint(port)) as client:
+            with pytest.raises(CommandRefused, match="remote control is disabled"):
+                client.send_force([0.0, 0.1, 0.0], ttl=0.1)
+            with pytest.raises(CommandRefused, match="remote control is disabled"):
+                client.load_scene((ROOT / "scenes" / "thin_plate.toml").read_text())
+    finally:
+        server.stop()
+
+
+def test_the_wire_format_doc_matches_the_layouts():
+    doc = (ROOT / "docs" / "wire-format.md").read_text()
+    for magic, dtype in ((b"OMNS", wire.STATE), (b"OMNJ", wire.JOINTS), (b"OMNP", wire.POSE), (b"OMNF", wire.FORCE)):
+        assert f"`{magic.decode()}`" in doc and f"({dtype.itemsize} bytes)" in doc
+    for name, (_, offset) in wire.STATE.fields["record"][0].fields.items():
+        assert f"| {8 + offset} | " in doc and f" | {name} | " in doc
+    example = bytes.fromhex("4f4d4e4601000000" + "00" * 8 + "000000000000e03f" + "000000000000d0bf" + "9a9999999999c93f")
+    assert wire.encode_force([0.0, 0.5, -0.25], 0.2) == example
