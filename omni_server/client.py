@@ -130,8 +130,7 @@ class Client:
         return self._get(name, payload, timeout)
 
     def _get(self, name: str, payload: bytes | None, timeout: float = 5.0) -> dict:
-        replies = list(self.session.get(self.key[name], payload=payload, timeout=timeout))
-        for reply in replies:
+        for reply in self.session.get(self.key[name], payload=payload, timeout=timeout):  # the first answer will do
             if reply.ok is not None:
                 return json.loads(bytes(reply.ok.payload))
             answer = json.loads(bytes(reply.err.payload))

@@ -153,6 +153,7 @@ class ZenohBridge:
 
     def _on_info(self, query) -> None:
         query.reply(self.key["info"], wire.to_json(self.info()))
+        query.drop()  # finalise now, so the client's get ends without waiting for its timeout
 
     def _answer(self, query, command) -> None:
         """Run a command from a get; reply with its result or the reason it was refused."""
@@ -162,8 +163,9 @@ class ZenohBridge:
             self.rejected += 1
             log.warning("refused %s: %s", query.key_expr, e)
             query.reply_err(wire.to_json({"ok": False, "error": str(e)}))
-            return
-        query.reply(query.key_expr, wire.to_json({"ok": True, **result}))
+        else:
+            query.reply(query.key_expr, wire.to_json({"ok": True, **result}))
+        query.drop()  # finalise now, so the client's get ends without waiting for its timeout
 
     def _quiet(self, payload, command) -> None:
         """Run a command from a put: there is nobody to answer, so a refusal is logged and counted."""
