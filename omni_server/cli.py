@@ -61,6 +61,8 @@ def _cmd_run(config: Config, args) -> int:
 
 def _run_overrides(args) -> list[str]:
     """The run command's shorthands, as --set overrides (they win over --set)."""
+    if args.command != "run":
+        return []
     pairs = {"scene": "scene.path", "driver": "driver.kind", "script": "driver.script", "operator": "driver.operator", "rate": "servo.rate_hz"}
     return [f"{key}={json.dumps(getattr(args, name))}" for name, key in pairs.items() if getattr(args, name, None) is not None]
 

@@ -16,6 +16,7 @@ Commands raise ``CommandRefused`` with the server's reason.
 from __future__ import annotations
 
 import json
+import queue
 import threading
 import time
 from typing import Iterator
@@ -59,13 +60,15 @@ class Client:
     def states(self, timeout: float | None = None, capacity: int = 1 << 16) -> Iterator[tuple[np.void, bool]]:
         """Every tick record from now on, with whether it comes from a replay. Stops after
         ``timeout`` s without a message (None: never)."""
-        sub = self.session.declare_subscriber(self.key["state"], zenoh.handlers.FifoChannel(capacity))
+        inbox: queue.Queue = queue.Queue(capacity)
+        sub = self.session.declare_subscriber(self.key["state"], lambda sample: inbox.put(bytes(sample.payload)))
         try:
             while True:
-                sample = sub.recv() if timeout is None else _recv(sub, timeout)
-                if sample is None:
+                try:
+                    payload = inbox.get(timeout=timeout)
+                except queue.Empty:
                     return
-                record, flags = wire.decode_state(bytes(sample.payload))
+                record, flags = wire.decode_state(payload)
                 yield record, bool(flags & wire.FLAG_REPLAY)
         finally:
             sub.undeclare()
@@ -137,12 +140,3 @@ class Client:
             raise CommandRefused(answer.get("error", "refused"))
         raise CommandRefused(f"no answer on {self.key[name]} within {timeout} s (is the server running?)")
 
-
-def _recv(sub, timeout: float):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        sample = sub.try_recv()
-        if sample is not None:
-            return sample
-        time.sleep(0.0005)
-    return None

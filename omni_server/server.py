@@ -75,7 +75,7 @@ class Server:
         self.exchange = GeometryExchange(config.scene.local_capacity, max(64, len(self.scene.objects)), max(16, len(self.scene.effects)))
         self.feed = SceneFeed(self.scene, self.exchange, self.feedback, config.scene.local_radius, config.scene.refresh_hz)
         self.stats = Stats()
-        self.edge = Edge(self.ring, self.control, [self.stats, *sinks])
+        self.edge = Edge(self.ring, self.control, [self.stats, *sinks], interval_s=c.edge_interval_us * 1e-6)
         # Threads made from here on (zenoh's, the feed, the edge, child processes) inherit the
         # creating thread's CPU affinity: keep them all off the servo's CPU.
         self._affinity = os.sched_getaffinity(0)

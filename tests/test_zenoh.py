@@ -215,3 +215,18 @@ def test_the_wire_format_doc_matches_the_layouts():
         assert f"| {8 + offset} | " in doc and f" | {name} | " in doc
     example = bytes.fromhex("4f4d4e4601000000" + "00" * 8 + "000000000000e03f" + "000000000000d0bf" + "9a9999999999c93f")
     assert wire.encode_force([0.0, 0.5, -0.25], 0.2) == example
+
+
+def test_echo_prints_decoded_states_from_a_live_server():
+    port = free_port()
+    server, _ = server_with_bridge(port)
+    server.start(duration_s=8.0)
+    try:
+        r = run_cli("echo", "state", "--connect", endpoint(port), "--count", "3", "--rate", "0", "--duration", "30", timeout=120)
+    finally:
+        server.stop()
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("omni/omni0/state: ")]
+    assert len(lines) >= 3
+    first = json.loads(lines[0].split(": ", 1)[1])
+    assert set(first) >= {"tick", "t_ns", "q", "x", "force", "flags"} and first["replay"] is False

@@ -17,6 +17,7 @@ BENCHMARKS = {
     "kinematics": "omni_server.bench.kinematics",
     "rendering": "omni_server.bench.rendering",
     "servo": "omni_server.bench.servo",
+    "zenoh": "omni_server.bench.zenoh",
 }
 
 

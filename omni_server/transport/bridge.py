@@ -97,19 +97,23 @@ class ZenohBridge:
             self._stats()
 
     def _changes(self, batch: np.ndarray) -> None:
-        for rec in batch:
-            buttons, obj = int(rec["buttons"]), int(rec["object"])
-            if buttons != self._last_buttons:
-                self.pubs["button"].put(wire.to_json({"tick": int(rec["tick"]), "t_ns": int(rec["t_ns"]), "buttons": buttons,
-                                                      "replay": bool(self.flags)}))  # fmt: skip
-                self._last_buttons = buttons
-            if obj != self._last_object:
-                self.pubs["contact"].put(wire.to_json({
-                    "tick": int(rec["tick"]), "t_ns": int(rec["t_ns"]), "object": self._object_name(obj),
-                    "point": rec["proxy"].tolist(), "normal": rec["normal"].tolist(), "force": rec["force"].tolist(),
-                    "replay": bool(self.flags),
-                }))  # fmt: skip
-                self._last_object = obj
+        """Publish button and contact changes (found with numpy; they are rare)."""
+        for field, last, topic in (("buttons", self._last_buttons, "button"), ("object", self._last_object, "contact")):
+            values = batch[field]
+            prev = np.concatenate([[values[0] if last is None else last], values[:-1]])
+            changed = np.flatnonzero(values != prev)
+            if last is None:
+                changed = np.concatenate([[0], changed])
+            for i in changed:
+                self.pubs[topic].put(wire.to_json(self._change_message(topic, batch[i])))
+        self._last_buttons, self._last_object = int(batch["buttons"][-1]), int(batch["object"][-1])
+
+    def _change_message(self, topic: str, rec) -> dict:
+        head = {"tick": int(rec["tick"]), "t_ns": int(rec["t_ns"]), "replay": bool(self.flags)}
+        if topic == "button":
+            return head | {"buttons": int(rec["buttons"])}
+        return head | {"object": self._object_name(int(rec["object"])), "point": rec["proxy"].tolist(),
+                       "normal": rec["normal"].tolist(), "force": rec["force"].tolist()}  # fmt: skip
 
     def _object_name(self, obj: int):
         objects = self.server.scene.objects

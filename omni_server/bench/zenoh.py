@@ -1,0 +1,92 @@
+"""``omni-server bench zenoh``: tick-to-subscriber latency in another process, delivery, and the
+servo's timing with and without publishing, in alternating blocks of one run.
+
+Latency is the subscriber's CLOCK_MONOTONIC on receipt minus the record's tick start (both
+processes read the same clock), so it includes the edge thread's draining interval.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config
+from ..server import Server
+from ..transport.bridge import ZenohBridge
+from .servo import timing
+
+SUBSCRIBER = textwrap.dedent(
+    """
+    import sys, time, numpy as np
+    from omni_server.client import Client
+    with Client(sys.argv[1]) as c:
+        ticks, lat = [], []
+        it = c.states(timeout=3.0)
+        print("ready", flush=True)
+        for record, _ in it:
+            lat.append(time.monotonic_ns() - int(record["t_ns"]))
+            ticks.append(int(record["tick"]))
+        np.savez(sys.argv[2], ticks=np.array(ticks), latency_ns=np.array(lat))
+    """
+)
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _block(config: Config, seconds: float, publish: bool, out: Path) -> tuple[np.ndarray, dict | None]:
+    port = _port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = replace(config, zenoh=replace(config.zenoh, listen=(endpoint,)))
+    errors = []
+    server = Server(cfg, sinks=[lambda b: errors.append(b["period_error_ns"].copy())])
+    sub = None
+    if publish:
+        server.attach(ZenohBridge(server, cfg.zenoh))
+        sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(out)], stdout=subprocess.PIPE, text=True)
+        sub.stdout.readline()
+        time.sleep(1.0)  # let the subscription reach the server
+    server.start(duration_s=seconds)
+    server.wait(seconds + 30)
+    summary = server.stop()
+    delivered = None
+    if sub is not None:
+        sub.wait(timeout=60)
+        got = np.load(out)
+        delivered = {"ticks": summary["ticks"], "received": int(len(got["ticks"])), "latency_ns": got["latency_ns"]}
+    return np.concatenate(errors), delivered
+
+
+def run(config: Config, args) -> dict:
+    quick = os.environ.get("OMNI_BENCH_QUICK") == "1"
+    blocks, seconds = (1, 2.0) if quick else (3, 10.0)
+    period = int(round(1e9 / config.servo.rate_hz))
+    with_pub, without, latency, sent, received = [], [], [], 0, 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for b in range(blocks):
+            err, d = _block(config, seconds, True, Path(tmp) / f"sub{b}.npz")
+            with_pub.append(err)
+            latency.append(d["latency_ns"])
+            sent, received = sent + d["ticks"], received + d["received"]
+            without.append(_block(config, seconds, False, Path(tmp) / "none.npz")[0])
+    lat = np.concatenate(latency) / 1e3
+    return {
+        "latency_us": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
+        "delivered_share": received / sent,
+        "ticks_sent": sent,
+        "servo_with_publishing": timing(np.concatenate(with_pub), period),
+        "servo_without_publishing": timing(np.concatenate(without), period),
+        "targets": {"latency_p50_us_max": 300, "latency_p99_us_max": 1500, "delivered_share": 1.0},
+    }
