@@ -111,7 +111,7 @@ def _describe(topic: str, payload: bytes, wire) -> str:
         return payload.decode("utf-8", "replace")
     msg = wire.header_ok(payload, *decoders[topic])
     body = msg["record"] if topic == "state" else msg
-    fields = [n for n in body.dtype.names if n not in ("magic", "version", "flags")]
+    fields = [n for n in body.dtype.names if topic == "state" or n not in ("magic", "version", "flags")]
     return json.dumps({n: (body[n].tolist() if hasattr(body[n], "tolist") else body[n]) for n in fields}
                       | {"replay": bool(msg["flags"] & wire.FLAG_REPLAY)})  # fmt: skip
 
