@@ -1,8 +1,8 @@
 """``omni-server bench zenoh``: tick-to-subscriber latency in another process, delivery, and the
 servo's timing with and without publishing, in alternating blocks of one run.
 
-Latency is the subscriber's CLOCK_MONOTONIC on receipt minus the record's tick start (both
-processes read the same clock), so it includes the edge thread's draining interval.
+Latency is the subscriber's CLOCK_MONOTONIC when its zenoh callback runs minus the record's tick
+start (both processes read the same clock), so it includes the edge thread's draining interval.
 """
 
 from __future__ import annotations
@@ -26,16 +26,25 @@ from .servo import timing
 
 SUBSCRIBER = textwrap.dedent(
     """
-    import sys, time, numpy as np
-    from omni_server.client import Client
-    with Client(sys.argv[1]) as c:
-        ticks, lat = [], []
-        it = c.states(timeout=3.0)
+    import struct, sys, time, numpy as np, zenoh
+    from omni_server.config import ZenohConfig
+    from omni_server.transport.bridge import keys, session_config
+    zc = ZenohConfig(connect=(sys.argv[1],), listen=())
+    got = []
+    def arrived(sample):  # timed on arrival, before any decoding beyond the two integers
+        now = time.monotonic_ns()
+        got.append((now, *struct.unpack_from("<qq", bytes(sample.payload), 8)))
+    with zenoh.open(session_config(zc, listen=False)) as session:
+        sub = session.declare_subscriber(keys(zc)["state"], arrived)
         print("ready", flush=True)
-        for record, _ in it:
-            lat.append(time.monotonic_ns() - int(record["t_ns"]))
-            ticks.append(int(record["tick"]))
-        np.savez(sys.argv[2], ticks=np.array(ticks), latency_ns=np.array(lat))
+        seen = -1
+        while True:  # until 3 s without a message after the first
+            time.sleep(3.0)
+            if len(got) == seen and seen > 0:
+                break
+            seen = len(got)
+    a = np.array(got, dtype=np.int64).reshape(-1, 3)
+    np.savez(sys.argv[2], ticks=a[:, 1], latency_ns=a[:, 0] - a[:, 2])
     """
 )
 
