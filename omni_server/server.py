@@ -89,8 +89,9 @@ class Server:
         self._thread = threading.Thread(target=self._loop, name="omni-servo", daemon=True)
 
     def attach(self, sink_and_service) -> None:
-        """Add an edge sink that also has start() and close() (a publisher, a recorder)."""
-        self.edge.add_sink(sink_and_service)
+        """Add an edge sink that also has start() and close() (a publisher, a recorder). It runs
+        before the statistics sink, which no client waits for."""
+        self.edge.sinks.insert(0, sink_and_service)
         self.attachments.append(sink_and_service)
 
     # -- the loop ------------------------------------------------------------------------------

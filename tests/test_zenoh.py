@@ -233,3 +233,20 @@ def test_echo_prints_decoded_states_from_a_live_server():
     assert len(lines) >= 3
     first = json.loads(lines[0].split(": ", 1)[1])
     assert set(first) >= {"tick", "t_ns", "q", "x", "force", "flags"} and first["replay"] is False
+
+
+def test_clients_tell_a_replay_from_a_live_device():
+    port = free_port()
+    config = load_config(None, [f'zenoh.listen=["{endpoint(port)}"]'])
+    server = Server(config)
+    server.attach(ZenohBridge(server, config.zenoh, replay=True))  # what `omni-server replay` publishes with
+    server.start(duration_s=4.0)
+    try:
+        with Client(endpoint(port)) as client:
+            assert client.wait_alive(30.0) and client.info()["replay"] is True
+            record, replay = next(client.states(timeout=10.0))
+            assert replay is True and record["tick"] >= 0
+            latest = client.latest()
+            assert latest is not None and latest[1] is True
+    finally:
+        server.stop()

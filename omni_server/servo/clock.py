@@ -6,6 +6,7 @@ rather than a ctypes pointer, so the functions that use them can be cached (``ca
 
 from __future__ import annotations
 
+import ctypes
 import os
 import threading
 import time
@@ -112,6 +113,18 @@ def missed_deadlines(period_errors_ns, period_ns: int) -> int:
     k periods and more late accounts for k (itself late, and the k - 1 skipped after it)."""
     e = np.asarray(period_errors_ns)
     return int(np.sum(np.maximum(e, 0) // period_ns))
+
+
+PR_SET_TIMERSLACK = 29  # <linux/prctl.h>
+
+
+def tight_timer() -> None:
+    """Let this thread's sleeps end within 1 us of their time instead of Linux's default 50 us
+    slack (the edge thread sleeps hundreds of microseconds between drains)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass  # not Linux: keep the default
 
 
 def python_monotonic_ns() -> int:

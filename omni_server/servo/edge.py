@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from .. import faults
-from .clock import missed_deadlines, python_monotonic_ns, yield_to_servo
+from .clock import missed_deadlines, python_monotonic_ns, tight_timer, yield_to_servo
 from .loop import CT_EDGE_HEARTBEAT_NS
 from .record import TICK_DTYPE
 from .shared import Ring
@@ -77,9 +77,6 @@ class Edge:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="omni-edge", daemon=True)
 
-    def add_sink(self, sink: Sink) -> None:
-        self.sinks.append(sink)
-
     def start(self) -> None:
         self.control[CT_EDGE_HEARTBEAT_NS] = python_monotonic_ns()
         self._thread.start()
@@ -105,6 +102,7 @@ class Edge:
 
     def _run(self) -> None:
         yield_to_servo()
+        tight_timer()
         while not self._stop.is_set():
             self.pump()
             time.sleep(self.interval)
