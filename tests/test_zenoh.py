@@ -15,6 +15,7 @@ from omni_server.client import Client, CommandRefused
 from omni_server.config import load_config
 from omni_server.server import Server
 from omni_server.servo.loop import CT_TICKS
+from omni_server.servo.record import describe
 from omni_server.transport import wire
 from omni_server.transport.bridge import ZenohBridge
 
@@ -214,8 +215,8 @@ def test_the_wire_format_doc_matches_the_layouts():
     doc = (ROOT / "docs" / "wire-format.md").read_text()
     for magic, dtype in ((b"OMNS", wire.STATE), (b"OMNJ", wire.JOINTS), (b"OMNP", wire.POSE), (b"OMNF", wire.FORCE)):
         assert f"`{magic.decode()}`" in doc and f"({dtype.itemsize} bytes)" in doc
-    for name, (_, offset) in wire.STATE.fields["record"][0].fields.items():
-        assert f"| {8 + offset} | " in doc and f" | {name} | " in doc
+    for field in describe():
+        assert f"| {8 + field['offset']} | " in doc and f" | {field['name']} | " in doc and field["doc"].split(" (")[0] in doc
     example = bytes.fromhex("4f4d4e4601000000" + "00" * 8 + "000000000000e03f" + "000000000000d0bf" + "9a9999999999c93f")
     assert wire.encode_force([0.0, 0.5, -0.25], 0.2) == example
 

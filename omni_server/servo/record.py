@@ -23,7 +23,7 @@ FIELDS = [
     ("depth", "f8", 1, "m", "penetration depth (zero out of contact)"),
     ("object", "i8", 1, "", "index of the touched object, -1 for none"),
     ("buttons", "i8", 1, "", "stylus button bits"),
-    ("manipulability", "f8", 1, "m^3", "|det J| (eq. 20)"),
+    ("manipulability", "f8", 1, "m^3", "abs(det J) (eq. 20)"),
     ("flags", "i8", 1, "", "fault/safety bits, see omni_server.faults"),
     ("period_error_ns", "i8", 1, "ns", "tick start minus its deadline"),
     ("compute_ns", "i8", 1, "ns", "time from tick start to the torque write"),

@@ -56,7 +56,7 @@ class RingReader:
     def __init__(self, ring: Ring, cursor: int):
         self.ring, self.cursor, self.missed = ring, cursor, 0
 
-    def drain(self, limit: int | None = None) -> np.ndarray:
+    def drain(self) -> np.ndarray:
         """Copy out the records written since the last call (oldest first)."""
         ring = self.ring
         head = int(ring.head[0])
@@ -64,7 +64,7 @@ class RingReader:
         if self.cursor < oldest:
             self.missed += oldest - self.cursor
             self.cursor = oldest
-        end = head if limit is None else min(head, self.cursor + limit)
+        end = head
         idx = np.arange(self.cursor, end) % ring.capacity
         out = ring.records[idx]
         # Records the producer lapped while we copied are torn: drop and count them.
@@ -74,12 +74,6 @@ class RingReader:
             self.missed += lapped
         self.cursor = end
         return out
-
-
-@njit(cache=True, nogil=True)
-def ring_slot(head, capacity):
-    """Row index of the next record to write."""
-    return head[0] % capacity
 
 
 @njit(cache=True, nogil=True)

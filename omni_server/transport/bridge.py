@@ -52,8 +52,9 @@ class ZenohBridge:
         self.key = keys(zc)
         self.flags = wire.FLAG_REPLAY if replay else 0
         self.session = zenoh.open(session_config(zc, listen=True))
-        # express: send each message at once instead of waiting to batch it with others (latency).
-        self.pubs = {name: self.session.declare_publisher(self.key[name], express=True)
+        # express: send each message at once rather than batch it (latency); BLOCK: under congestion
+        # the edge thread waits instead of dropping ticks (the ring holds a minute of them).
+        self.pubs = {name: self.session.declare_publisher(self.key[name], express=True, congestion_control=zenoh.CongestionControl.BLOCK)
                      for name in ("state", "joint_states", "pose", "button", "contact", "stats")}  # fmt: skip
         self._last_buttons: int | None = None
         self._last_object: int | None = None
