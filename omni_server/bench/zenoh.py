@@ -1,7 +1,8 @@
 """``omni-server bench zenoh``: tick-to-subscriber latency in another process, delivery, and the
 servo's timing with and without publishing, in alternating blocks of one run.
 
-Latency is the subscriber's CLOCK_MONOTONIC when its zenoh callback runs minus the record's tick
+Each publishing block also swaps the scene half-way through (a client's cmd/scene) and counts
+the deadlines missed within 500 ticks of it. Latency is the subscriber's CLOCK_MONOTONIC when its zenoh callback runs minus the record's tick
 start (both processes read the same clock), so it includes the edge thread's draining interval.
 """
 
@@ -19,8 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..client import Client
 from ..config import Config
-from ..server import Server
+from ..server import REPO, Server
+from ..servo.clock import missed_deadlines
+from ..servo.loop import CT_TICKS
 from ..transport.bridge import ZenohBridge
 from .servo import timing
 
@@ -56,11 +60,13 @@ def _port() -> int:
 
 
 def _block(config: Config, seconds: float, publish: bool, out: Path) -> tuple[np.ndarray, dict | None]:
+    """One run of ``seconds``; when publishing, a subscriber process times the ticks and, half-way,
+    a client swaps the scene. Returns (period errors ns, delivery figures)."""
     port = _port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = replace(config, zenoh=replace(config.zenoh, listen=(endpoint,)))
-    errors = []
-    server = Server(cfg, sinks=[lambda b: errors.append(b["period_error_ns"].copy())])
+    cfg = replace(config, zenoh=replace(config.zenoh, listen=(endpoint,)), control=replace(config.control, allow_remote=True))
+    errors, ticks = [], []
+    server = Server(cfg, sinks=[lambda b: (errors.append(b["period_error_ns"].copy()), ticks.append(b["tick"].copy()))])
     sub = None
     if publish:
         server.attach(ZenohBridge(server, cfg.zenoh))
@@ -68,27 +74,37 @@ def _block(config: Config, seconds: float, publish: bool, out: Path) -> tuple[np
         sub.stdout.readline()
         time.sleep(1.0)  # let the subscription reach the server
     server.start(duration_s=seconds)
+    swap_tick = None
+    if publish:
+        time.sleep(seconds / 2)
+        with Client(endpoint) as client:
+            swap_tick = int(server.control[CT_TICKS])
+            client.load_scene((REPO / "scenes" / "thin_plate.toml").read_text())
     server.wait(seconds + 30)
     summary = server.stop()
+    err, tick = np.concatenate(errors), np.concatenate(ticks)
     delivered = None
     if sub is not None:
         sub.wait(timeout=60)
         got = np.load(out)
-        delivered = {"ticks": summary["ticks"], "received": int(len(got["ticks"])), "latency_ns": got["latency_ns"]}
-    return np.concatenate(errors), delivered
+        near_swap = np.abs(tick - swap_tick) <= 500
+        delivered = {"ticks": summary["ticks"], "received": int(len(got["ticks"])), "latency_ns": got["latency_ns"],
+                     "swap_window_missed": missed_deadlines(err[near_swap], server.period_ns)}  # fmt: skip
+    return err, delivered
 
 
 def run(config: Config, args) -> dict:
     quick = os.environ.get("OMNI_BENCH_QUICK") == "1"
     blocks, seconds = (1, 2.0) if quick else (3, 10.0)
     period = int(round(1e9 / config.servo.rate_hz))
-    with_pub, without, latency, sent, received = [], [], [], 0, 0
+    with_pub, without, latency, sent, received, swap_missed = [], [], [], 0, 0, []
     with tempfile.TemporaryDirectory() as tmp:
         for b in range(blocks):
             err, d = _block(config, seconds, True, Path(tmp) / f"sub{b}.npz")
             with_pub.append(err)
             latency.append(d["latency_ns"])
             sent, received = sent + d["ticks"], received + d["received"]
+            swap_missed.append(d["swap_window_missed"])
             without.append(_block(config, seconds, False, Path(tmp) / "none.npz")[0])
     lat = np.concatenate(latency) / 1e3
     return {
@@ -97,5 +113,6 @@ def run(config: Config, args) -> dict:
         "ticks_sent": sent,
         "servo_with_publishing": timing(np.concatenate(with_pub), period),
         "servo_without_publishing": timing(np.concatenate(without), period),
+        "scene_swaps": {"count": len(swap_missed), "missed_deadlines_within_500_ticks": swap_missed},
         "targets": {"latency_p50_us_max": 300, "latency_p99_us_max": 1500, "delivered_share": 1.0},
     }
