@@ -183,6 +183,7 @@ def test_malformed_commands_are_refused_with_the_reason(remote_server, key, payl
     before = int(server.control[CT_TICKS])
     with pytest.raises(CommandRefused, match=reason.replace("(", r"\(").replace("[", r"\[")):
         client.request(key, payload, timeout=20.0)
+    time.sleep(0.01)  # a refusal can come back within one servo period
     assert server.running() and server.control[CT_TICKS] > before
 
 
