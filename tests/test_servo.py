@@ -132,10 +132,13 @@ def test_driver_faults_zero_the_force_in_the_same_tick(fault):
 
 
 def test_a_stalled_scene_thread_zeroes_the_force_once_its_geometry_is_stale():
+    stalled = {}
+
     def stall_midway(server):
         while server.control[CT_TICKS] < 2500:
             time.sleep(0.0005)  # a spinning Python thread would starve the scene thread of the GIL
         server.feed.stall()
+        stalled["at_ns"] = time.monotonic_ns()
 
     records, _, _ = run(["driver.script=press", "servo.stale_geometry_ms=20"], seconds=3.5, scene=wall(500.0), during=stall_midway)
     stale = records[(records["flags"] & faults.GEOMETRY_STALE) != 0]
@@ -143,7 +146,8 @@ def test_a_stalled_scene_thread_zeroes_the_force_once_its_geometry_is_stale():
     first = stale[0]
     prior = records[records["tick"] == first["tick"] - 1][0]
     assert np.linalg.norm(prior["force"]) > 0.5 and np.all(first["force"] == 0)
-    assert first["tick"] - 2500 <= 25  # within the 20 ms staleness bound (and a refresh period)
+    # Stale within the 20 ms bound plus the refresh that may still have been under way.
+    assert first["t_ns"] - stalled["at_ns"] <= 25e6
     assert np.all(stale["force"] == 0)
 
 
