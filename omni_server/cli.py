@@ -54,7 +54,16 @@ def _cmd_run(config: Config, args) -> int:
         from .transport.bridge import ZenohBridge
 
         server.attach(ZenohBridge(server, config.zenoh))
+    recorder = None
+    if args.record is not None:
+        from .recording.writer import Recorder
+
+        path = args.record or str(Path(config.recording.directory) / time.strftime("omni-%Y%m%d-%H%M%S.mcap"))
+        recorder = Recorder(server, path)
+        server.add_service(recorder)
     summary = server.run(duration_s=args.duration, launched=args.launched)
+    if recorder is not None:
+        summary["recording"] = {"path": str(recorder.path), "ticks": recorder.ticks, "bytes": recorder.path.stat().st_size}
     print("loop stats: " + json.dumps(summary))
     return 0
 
@@ -160,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--operator", help="sim operator: healthy or impaired")
     run.add_argument("--rate", type=float, help="servo rate in Hz, 500 to 4000 (sets servo.rate_hz)")
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    run.add_argument("--record", nargs="?", const="", metavar="PATH", help="record every tick to MCAP (default path: [recording] directory)")
     run.set_defaults(handler=_cmd_run)
 
     def client_command(name, help_text, handler):

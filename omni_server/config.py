@@ -154,6 +154,13 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """``[recording]``: where ``run --record`` writes its MCAP files."""
+
+    directory: str = setting("recordings", doc="folder for recordings named by their start time")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one attribute per TOML table."""
 
@@ -163,6 +170,7 @@ class Config:
     scene: SceneConfig = field(default_factory=SceneConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
 
 
 # --------------------------------------------------------------------------------------------

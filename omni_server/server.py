@@ -89,10 +89,14 @@ class Server:
         self._thread = threading.Thread(target=self._loop, name="omni-servo", daemon=True)
 
     def attach(self, sink_and_service) -> None:
-        """Add an edge sink that also has start() and close() (a publisher, a recorder). It runs
-        before the statistics sink, which no client waits for."""
+        """Add an edge sink that also has start() and close() (a publisher). It runs before the
+        statistics sink, which no client waits for."""
         self.edge.sinks.insert(0, sink_and_service)
         self.attachments.append(sink_and_service)
+
+    def add_service(self, service) -> None:
+        """Add something with start() and close() that reads the ring on its own (a recorder)."""
+        self.attachments.append(service)
 
     # -- the loop ------------------------------------------------------------------------------
 
