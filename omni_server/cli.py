@@ -141,6 +141,13 @@ def _cmd_load_scene(config: Config, args) -> int:
     return 0
 
 
+def _cmd_info(config: Config, args) -> int:
+    from .recording.reader import describe
+
+    print(json.dumps(describe(args.file), indent=2))
+    return 0
+
+
 def _cmd_bench(config: Config, args) -> int:
     from . import bench
 
@@ -191,6 +198,10 @@ def build_parser() -> argparse.ArgumentParser:
     sf.add_argument("--ttl", type=float, default=0.5, help="how long it lasts (s)")
     ls = client_command("load-scene", "replace the running server's scene", _cmd_load_scene)
     ls.add_argument("file", help="scene TOML file")
+
+    info = commands.add_parser("info", help="describe a recording: channels, duration, rate, gaps, faults")
+    info.add_argument("file", help="MCAP recording")
+    info.set_defaults(handler=_cmd_info)
 
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))

@@ -52,3 +52,26 @@ def test_run_record_from_the_cli_counts_every_tick_in_under_160_bytes_each(tmp_p
     _, recorded, _ = read_ticks(path)
     assert len(recorded) == stats["ticks"] == stats["recording"]["ticks"]
     assert path.stat().st_size / len(recorded) <= 160
+
+
+def test_info_describes_a_recording_and_bad_files_get_clear_errors(tmp_path):
+    path = tmp_path / "i.mcap"
+    r = run_cli("run", "--duration", "2", "--record", path, "--set", "zenoh.enabled=false", timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    info = run_cli("info", path, timeout=120)
+    assert info.returncode == 0, info.stderr
+    d = json.loads(info.stdout)
+    assert d["ticks"] >= 2000 and d["channels"]["/omni0/ticks"] == -(-d["ticks"] // BATCH)
+    assert d["gaps"]["missing_records"] == [] and d["configured_rate_hz"] == 1000.0
+    assert 900 < d["tick_rate_hz"] < 1100 and "shutdown" in d["faults"]
+    bad = {
+        "empty.mcap": b"",
+        "text.mcap": b"not a recording\n",
+        "cut.mcap": path.read_bytes()[: path.stat().st_size // 2],
+    }
+    for name, data in bad.items():
+        (tmp_path / name).write_bytes(data)
+    for name, reason in (("empty.mcap", "empty file"), ("text.mcap", "not an MCAP file"), ("cut.mcap", "corrupt or truncated"),
+                         ("missing.mcap", "cannot open")):  # fmt: skip
+        r = run_cli("info", tmp_path / name, timeout=120)
+        assert r.returncode == 7 and str(tmp_path / name) in r.stderr and reason in r.stderr, (name, r.stderr)

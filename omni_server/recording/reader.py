@@ -1,0 +1,76 @@
+"""Reading recordings back: the tick channel as one array, and what ``omni-server info`` prints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from .. import faults
+from ..errors import OmniError
+from . import ticks
+
+
+class RecordingError(OmniError):
+    """A file that is not a readable recording: names the file and the reason."""
+
+    exit_code = 7
+
+    def __init__(self, path, reason: str):
+        self.path, self.reason = str(path), reason
+        super().__init__(f"{path}: {reason}")
+
+
+def read(path: str | Path):
+    """(tick records, {topic: message count}, {metadata name: dict}) of a recording."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise RecordingError(path, f"cannot open: {e.strerror}") from None
+    if size == 0:
+        raise RecordingError(path, "empty file")
+    with open(path, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise RecordingError(path, "not an MCAP file (bad magic)")
+        f.seek(0)
+        try:
+            reader = make_reader(f)
+            counts: dict[str, int] = {}
+            batches = []
+            for _, channel, message in reader.iter_messages():
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                if channel.message_encoding == ticks.MESSAGE_ENCODING:
+                    batches.append(ticks.decode(message.data))
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        except (McapError, ValueError, EOFError, KeyError) as e:
+            raise RecordingError(path, f"corrupt or truncated ({type(e).__name__}: {e})") from None
+    if not batches:
+        raise RecordingError(path, "holds no tick channel")
+    return np.concatenate(batches), counts, metadata
+
+
+def describe(path: str | Path) -> dict:
+    """Channels and counts, duration, achieved tick rate, gaps and faults."""
+    records, counts, metadata = read(path)
+    t = records["t_ns"].astype(np.int64)
+    duration = (t[-1] - t[0]) * 1e-9
+    rate = float(metadata.get("omni_server", {}).get("rate_hz", 0.0)) or None
+    period = 1e9 / rate if rate else float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    tick_gaps = np.flatnonzero(np.diff(records["tick"]) != 1)
+    late = records["period_error_ns"] > period
+    fault_counts = {name: int(np.count_nonzero(records["flags"] & bit)) for bit, name in faults.NAMES.items()
+                    if np.any(records["flags"] & bit)}  # fmt: skip
+    return {
+        "file": str(path),
+        "channels": counts,
+        "ticks": int(len(records)),
+        "duration_s": duration,
+        "tick_rate_hz": (len(records) - 1) / duration if duration > 0 else 0.0,
+        "configured_rate_hz": rate,
+        "gaps": {"missing_records": [int(records["tick"][i]) + 1 for i in tick_gaps], "late_ticks": int(np.count_nonzero(late))},
+        "faults": fault_counts,
+        "metadata": sorted(metadata),
+    }
