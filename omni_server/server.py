@@ -66,7 +66,6 @@ class Server:
         ctl[L.CT_PASSIVITY] = 1.0 if c.passivity else 0.0
         ctl[L.CT_MAX_DAMPING] = config.device.max_damping
         ctl[L.CT_VEL_ALPHA] = 1.0 - np.exp(-2 * np.pi * c.velocity_filter_hz / c.rate_hz)
-        ctl[L.CT_STIFFNESS_SCALE] = 1.0
         self.safety = safety_params(config.device.max_force, c.max_velocity, c.ramp_in_s, c.ramp_out_s, self.period_ns * 1e-9)
         self.feedback = np.zeros(L.N_FEEDBACK)
         tip = kin.forward(self.driver.initial_q(), self.arm)

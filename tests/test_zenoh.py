@@ -91,7 +91,7 @@ def test_liveliness_and_info_from_a_server_process():
             info = client.info()
             assert info["device"]["model"] == "omni" and info["wire_version"] == wire.VERSION
             assert info["scene"]["name"] == "default" and info["keys"]["state"] == "omni/omni0/state"
-            assert info["replay"] is False and info["remote_control"] is False
+            assert info["replay"] is False and info["remote_control"] is False and info["driver"]["kind"] == "sim"
             proc.wait(timeout=60)
             assert proc.returncode == 0
             time.sleep(0.5)

@@ -47,7 +47,6 @@ CT_MAX_DAMPING = 9  # N s/m, bound of the passivity controller
 CT_EXT_FORCE = 10  # (3,) N, a remote client's force ...
 CT_EXT_EXPIRY_NS = 13  # ... valid until this time
 CT_VEL_ALPHA = 14  # velocity filter coefficient in (0, 1]
-CT_STIFFNESS_SCALE = 15  # multiplies every material's stiffness (runtime tuning)
 # ... and by the loop (status).
 CT_RUNNING = 16  # 1 while the loop runs
 CT_TICKS = 17  # ticks run so far
@@ -157,10 +156,8 @@ def run_loop(kind, dstate, dparams, dtable, arm, control, safety, feedback,
             rout[rf.OUT_OBJECT] = -1.0
             rout[rf.OUT_PROXY : rf.OUT_PROXY + 3] = rstate[rf.ST_PROXY : rf.ST_PROXY + 3]
         else:
-            materials = p_mat[active].copy()
-            materials[:, 0] *= control[CT_STIFFNESS_SCALE]
             rf.render(x, xdot, p_tris[active], p_normals[active], p_obj[active], p_two[active], int(meta[GM_COUNT]),
-                      meta[GM_COVER : GM_COVER + N_COVER], materials, p_eff[active], int(meta[GM_N_EFFECTS]),
+                      meta[GM_COVER : GM_COVER + N_COVER], p_mat[active], p_eff[active], int(meta[GM_N_EFFECTS]),
                       rstate, rout)  # fmt: skip
             flags |= int(rout[rf.OUT_FLAGS])
         for i in range(3):

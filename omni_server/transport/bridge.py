@@ -150,6 +150,7 @@ class ZenohBridge:
             "replay": bool(self.flags),
             "device": {"model": device.model, "label": device.device_model.label, "max_force": float(server.safety[0]),
                        "max_stiffness": device.max_stiffness, "max_damping": device.max_damping},
+            "driver": server.driver.describe(),
             "rate_hz": 1e9 / server.period_ns,
             "keys": self.key,
             "scene": server.scene.summary(),
