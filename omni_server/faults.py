@@ -32,20 +32,8 @@ CONTACT = 1 << 11
 
 ZEROING = NONFINITE | VELOCITY_LIMIT | GEOMETRY_EXHAUSTED | GEOMETRY_STALE | DRIVER_ERROR | OVERRUN | EDGE_DEAD
 
-NAMES = {
-    NONFINITE: "nonfinite",
-    VELOCITY_LIMIT: "velocity_limit",
-    GEOMETRY_EXHAUSTED: "geometry_exhausted",
-    GEOMETRY_STALE: "geometry_stale",
-    DRIVER_ERROR: "driver_error",
-    OVERRUN: "overrun",
-    EDGE_DEAD: "edge_dead",
-    SHUTDOWN: "shutdown",
-    CLAMPED: "clamped",
-    RAMPING: "ramping",
-    PASSIVITY: "passivity",
-    CONTACT: "contact",
-}
+#: bit -> lower-case name, from the single-bit constants above.
+NAMES = {v: k.lower() for k, v in dict(globals()).items() if k.isupper() and isinstance(v, int) and v and not v & (v - 1)}
 
 
 def describe(flags: int) -> list[str]:
