@@ -5,7 +5,7 @@ omni_server on PYTHONPATH: old (before the plumbing refactor, flat arguments) or
     PYTHONPATH=/tmp/before OMNI_NUMBA_CACHE=/tmp/before-numba python benchmarks/tick_cost.py tests/data/recorded_before_the_plumbing_refactor.mcap 5
     PYTHONPATH=. OMNI_NUMBA_CACHE=/tmp/after-numba python benchmarks/tick_cost.py tests/data/recorded_before_the_plumbing_refactor.mcap 5
 
-Alternate the two a few times: the machine is shared. Prints microseconds per tick per repetition.
+Alternate the two a few times: the machine is shared. Prints microseconds of CPU per tick per repetition, each the median of many batches.
 """
 import sys, time, json
 import numpy as np
@@ -43,8 +43,16 @@ else:
 t0 = time.monotonic_ns()
 run(10, t0)
 res = Resimulation(sys.argv[1]); res.run()
+# Many short batches, timed on the thread's CPU clock: a batch the machine preempted costs no
+# more than one it did not, and the median over batches shrugs off cache and frequency noise.
 out = {"loop_tick_us": [], "resim_us": []}
 for rep in range(int(sys.argv[2])):
-    t = time.perf_counter(); run(20000, t0); out["loop_tick_us"].append((time.perf_counter() - t) / 20000 * 1e6)
-    t = time.perf_counter(); res.run(); out["resim_us"].append((time.perf_counter() - t) / len(res.recorded) * 1e6)
+    batches = []
+    for _ in range(40):
+        t = time.thread_time_ns(); run(2000, t0); batches.append((time.thread_time_ns() - t) / 2000 / 1e3)
+    out["loop_tick_us"].append(float(np.median(batches)))
+    batches = []
+    for _ in range(5):
+        t = time.thread_time_ns(); res.run(); batches.append((time.thread_time_ns() - t) / len(res.recorded) / 1e3)
+    out["resim_us"].append(float(np.median(batches)))
 print(json.dumps({k: [round(x, 3) for x in v] for k, v in out.items()}))

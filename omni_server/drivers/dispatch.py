@@ -13,7 +13,7 @@ from .replay import replay_read, replay_write
 from .sim import sim_read, sim_write
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def driver_read(io, tick, q, pose):
     """Read tick ``tick`` into ``q`` (3,) rad and, where the driver measures them, ``pose`` (7,)
     (gimbal angles rad, stylus quaternion). Returns (status, buttons, flags the driver adds)."""
@@ -26,7 +26,7 @@ def driver_read(io, tick, q, pose):
     return READ_ERROR, 0, 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def driver_write(io, tau, dt):
     """Send the joint torques ``tau`` (3,) N m, to be held for ``dt`` s."""
     if io.kind == KIND_SIM:

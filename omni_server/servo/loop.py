@@ -119,7 +119,11 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
     tau, force, safe_force = ls[LS.tau : LS.tau + 3], ls[LS.force : LS.force + 3], ls[LS.safe_force : LS.safe_force + 3]
     rout, rstate = ls[LS.out : LS.out + rf.N_OUT], ls[LS.render : LS.render + rf.N_STATE]
     sstate, pstate = ls[LS.safety : LS.safety + N_SAFETY_STATE], ls[LS.passivity : LS.passivity + N_PASSIVITY_STATE]
-    dt = control.i8[CT.period_ns] * 1e-9
+    # Each bundle is unpacked once: every read of an array out of a bundle costs its reference
+    # count a round trip, and a tick reads these dozens of times.
+    c_f8, c_i8 = control
+    meta, mesh, near, materials, effects = scene
+    dt = c_i8[CT.period_ns] * 1e-9
     flags = env
 
     # 1. driver read
@@ -132,7 +136,7 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
         q[:] = q_last  # keep rendering from the last good reading; the force is zero anyway
     elif ls[LS.good_q] != 0.0:
         for i in range(3):
-            qdot[i] += control.f8[CT.vel_alpha] * ((q[i] - q_last[i]) / dt - qdot[i])
+            qdot[i] += c_f8[CT.vel_alpha] * ((q[i] - q_last[i]) / dt - qdot[i])
     if status == READ_OK and finite:
         q_last[:] = q
         ls[LS.good_q] = 1.0
@@ -148,7 +152,6 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
         rstate[rf.ST.proxy : rf.ST.proxy + 3] = x
 
     # 3. rendering on the scene mesh
-    meta = scene.meta
     if meta.i8[GM.version] != ls[LS.version]:
         # A new scene: restart the proxy at the tip and ramp the force in, never a kick.
         ls[LS.version] = meta.i8[GM.version]
@@ -164,14 +167,14 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
         # faster (its force is off then): it holds the side the tip came in by.
         v_max = safety[SP.max_velocity]
         max_slide = 0.0 if xdot[0] ** 2 + xdot[1] ** 2 + xdot[2] ** 2 > v_max * v_max else SLIDE_PERIODS * v_max * dt
-        rf.render(x, xdot, scene.mesh, scene.near, meta.i8[GM.n_near], meta.f8[GM.cover : GM.cover + N_COVER], max_slide,
-                  scene.materials, scene.effects, meta.i8[GM.n_effects], rstate, rout)  # fmt: skip
+        rf.render(x, xdot, mesh, near, meta.i8[GM.n_near], meta.f8[GM.cover : GM.cover + N_COVER], max_slide,
+                  materials, effects, meta.i8[GM.n_effects], rstate, rout)  # fmt: skip
         flags |= int(rout[rf.OUT.flags])
 
     # 4. safety: remote force, passivity, then the safety kernel
     for i in range(3):
         force[i] = rout[rf.OUT.force + i] + ext[i]
-    if control.i8[CT.passivity] != 0.0 and passivity_control(force, x, xdot, dt, control.f8[CT.max_damping], pstate) > 0.0:
+    if c_i8[CT.passivity] != 0.0 and passivity_control(force, x, xdot, dt, c_f8[CT.max_damping], pstate) > 0.0:
         flags |= faults.PASSIVITY
     flags = apply_safety(force, x, xdot, flags, safety, sstate, safe_force)
     passivity_applied(safe_force, pstate)
@@ -253,8 +256,12 @@ def loop_tick(args, lc, work, now):
     (LOOP_COUNTERS; the clock's owner sets the next one): the watchdogs, the freshest geometry
     words and the mesh they name, ``servo_tick``, the record into the ring, the feedback.
     Returns True once the loop is done (shutdown ramped out)."""
-    control, ls, ring, ext = args.shared.control, args.ls, args.ring, work.ext
-    period = control.i8[CT.period_ns]
+    driver, arm, shared, geometry, ring, ls = args  # once each, as in servo_tick
+    control, safety, feedback = shared
+    c_f8, c_i8 = control
+    ring_f8, ring_i8, head = ring
+    ext, ts = work.ext, work.ts
+    period = c_i8[CT.period_ns]
     tick = lc[LC.tick]
     late_by = now - lc[LC.deadline]
     if late_by > period:
@@ -263,36 +270,38 @@ def loop_tick(args, lc, work, now):
     else:
         lc[LC.streak] = 0
 
-    active = take_geometry(args.geometry.shared, args.geometry.private, lc[LC.active])
+    exchanged, private, arena = geometry
+    active = take_geometry(exchanged, private, lc[LC.active])
     lc[LC.active] = active
-    scene = scene_view(args.geometry, active)
+    scene = scene_view(private, arena, active)
+    meta_i8 = scene.meta.i8
     env = 0
-    stamp = scene.meta.i8[GM.stamp_ns]
-    if stamp == 0 or now - stamp > control.i8[CT.stale_ns]:
+    stamp = meta_i8[GM.stamp_ns]
+    if stamp == 0 or now - stamp > c_i8[CT.stale_ns]:
         env |= faults.GEOMETRY_STALE
-    if control.i8[CT.edge_timeout_ns] > 0 and now - control.i8[CT.edge_heartbeat_ns] > control.i8[CT.edge_timeout_ns]:
+    if c_i8[CT.edge_timeout_ns] > 0 and now - c_i8[CT.edge_heartbeat_ns] > c_i8[CT.edge_timeout_ns]:
         env |= faults.EDGE_DEAD
-    if lc[LC.streak] >= control.i8[CT.overrun_streak]:
+    if lc[LC.streak] >= c_i8[CT.overrun_streak]:
         env |= faults.OVERRUN
-    if control.i8[CT.stop] != 0 or (control.i8[CT.max_ticks] >= 0 and tick >= control.i8[CT.max_ticks]):
+    if c_i8[CT.stop] != 0 or (c_i8[CT.max_ticks] >= 0 and tick >= c_i8[CT.max_ticks]):
         env |= faults.SHUTDOWN
-    live = now < control.i8[CT.ext_expiry_ns]
+    live = now < c_i8[CT.ext_expiry_ns]
     for i in range(3):
-        ext[i] = control.f8[CT.ext_force + i] if live else 0.0
+        ext[i] = c_f8[CT.ext_force + i] if live else 0.0
 
-    row = ring.head[0] % ring.f8.shape[0]
-    flags = servo_tick(args.driver, args.arm, control, args.shared.safety, ls, scene, tick, env, ext, ring, row)
-    ring.i8[row, R.C_T], ring.i8[row, R.C_PERIOD_ERR] = now, late_by
-    ring.i8[row, R.C_COMPUTE] = monotonic_ns(work.ts) - now
-    ring_publish(ring.head)
-    feedback_publish(args.shared.feedback, tick, now, ls[LS.x : LS.x + 3], ls[LS.out + rf.OUT.proxy : LS.out + rf.OUT.proxy + 3],
-                     scene.meta.i8[GM.slot])  # fmt: skip
+    row = head[0] % ring_f8.shape[0]
+    flags = servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, ring, row)
+    ring_i8[row, R.C_T], ring_i8[row, R.C_PERIOD_ERR] = now, late_by
+    ring_i8[row, R.C_COMPUTE] = monotonic_ns(ts) - now
+    ring_publish(head)
+    feedback_publish(feedback, tick, now, ls[LS.x : LS.x + 3], ls[LS.out + rf.OUT.proxy : LS.out + rf.OUT.proxy + 3],
+                     meta_i8[GM.slot])  # fmt: skip
 
     lc[LC.tick] = tick + 1
-    control.i8[CT.ticks], control.i8[CT.missed], control.i8[CT.last_flags] = tick + 1, lc[LC.missed], flags
+    c_i8[CT.ticks], c_i8[CT.missed], c_i8[CT.last_flags] = tick + 1, lc[LC.missed], flags
     if flags & faults.SHUTDOWN and ls[LS.safety + SS.gain] == 0.0:
-        control.i8[CT.exit] = EXIT_STOP if control.i8[CT.stop] != 0 else EXIT_MAX_TICKS
-        control.i8[CT.running] = 0
+        c_i8[CT.exit] = EXIT_STOP if c_i8[CT.stop] != 0 else EXIT_MAX_TICKS
+        c_i8[CT.running] = 0
         return True
     return False
 

@@ -205,9 +205,9 @@ def take_geometry(src, dst, active):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def scene_view(geometry, active):
-    """The private slot ``active`` and the arena slot it names, as a SceneView."""
-    p, a = geometry.private, geometry.arena
+def scene_view(p, a, active):
+    """The private slot ``active`` of ``p`` (GeometrySlots) and the slot of the arena ``a`` (a Mesh
+    of slots) it names, as a SceneView."""
     slot = p.meta.i8[active, GM.slot]
     mesh = Mesh(a.tris[slot], a.normals[slot], a.tri_obj[slot], a.two_sided[slot], a.lo[slot], a.hi[slot], a.trees[slot])
     return SceneView(Words(p.meta.f8[active], p.meta.i8[active]), mesh, p.near[active], p.materials[active], p.effects[active])
