@@ -98,6 +98,8 @@ def run_in_foreground(server, duration_s: float | None = None, out: Callable[[st
         while server.control.i8[CT.ticks] == 0 and server.running():
             time.sleep(0.001)
         out(f"first tick {time.perf_counter() - t0:.2f} s after launch")
+        for warning in server.warnings:  # what the start could not have as configured (scheduling, memory)
+            print(f"omni-server: warning: {warning}", file=sys.stderr)
         while not server.wait(status_every):
             out(status_line(server, server.stats.take_window()))
             if server.failed is None and (failed := server.failure()) is not None:
@@ -386,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))
     be.add_argument("--scheduling", action="store_true", help="servo: also compare CPU pinning and SCHED_FIFO")
+    be.add_argument("--load", action="store_true", help="servo: also run beside two busy processes, and beside a memory- and IO-heavy one")
     be.add_argument("--driver", choices=drivers.names(), default="sim",
                     help="servo: 'openhaptics' times the real device's own scheduler instead")  # fmt: skip
     be.add_argument("--seconds", type=float, help="soak: how long to run after the warm-up (default 120)")

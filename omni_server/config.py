@@ -96,8 +96,8 @@ class ServoConfig:
     """``[servo]``: the real-time loop."""
 
     rate_hz: float = setting(1000.0, ge=500.0, le=4000.0, doc="servo rate (Hz)")
-    mode: str = setting("busy", choices=("busy", "sleep"), doc="busy-wait to each deadline, or sleep then spin")
-    spin_us: float = setting(200.0, ge=0.0, le=2000.0, doc="sleep mode: busy-wait this long before each deadline (us)")
+    mode: str = setting("sleep", choices=("busy", "sleep"), doc="sleep then spin to each deadline, or busy-wait (SCHED_OTHER only)")
+    spin_us: float = setting(600.0, ge=0.0, le=2000.0, doc="sleep mode: busy-wait this long before each deadline, at most 80 % of the period (us)")
     ramp_in_s: float = setting(0.5, ge=0.0, le=10.0, doc="force ramp-in after start or a fault (s)")
     ramp_out_s: float = setting(0.05, ge=0.0, le=1.0, doc="force ramp-out on shutdown (s)")
     max_velocity: float = setting(1.5, gt=0.0, le=10.0, doc="software velocity limit: faster zeroes the force (m/s)")
@@ -108,7 +108,10 @@ class ServoConfig:
     edge_timeout_ms: float = setting(2000.0, ge=0.0, le=60000.0, doc="edge thread silent this long zeroes the force; 0 off (ms)")
     passivity: bool = setting(False, doc="time-domain passivity controller (Hannaford & Ryu 2002)")
     ring_size: int = setting(1 << 16, ge=1024, le=1 << 24, doc="tick records held for the edge")
-    sched_fifo: bool = setting(False, doc="run the loop thread SCHED_FIFO (needs permission)")
+    sched_fifo: bool = setting(True, doc="run the loop thread SCHED_FIFO where permitted (else one warning: README, 'Real-time scheduling')")
+    priority: int = setting(80, ge=1, le=99, doc="the loop thread's SCHED_FIFO priority")
+    lock_memory: bool = setting(True, doc="lock the process's pages in RAM as they are touched (mlockall)")
+    keep_cpu_busy: bool = setting(True, doc="sleep mode: a SCHED_IDLE process spins on the servo's CPU so it never idles")
     pin: bool = setting(True, doc="pin the loop thread to one CPU and keep the other threads off it")
     cpu: int = setting(-1, ge=-1, le=1023, doc="the CPU to pin to; -1: the last one available")
 

@@ -24,7 +24,7 @@ from .drivers import driver_class
 from .errors import ComponentError, OmniError, SceneError, describe
 from .rendering.safety import SP
 from .scene import SceneLimits, load_scene
-from .servo import clock
+from .servo import clock, scheduling
 from .servo import loop as L
 from .servo.edge import Edge, Feeder, Sink, Stats
 from .servo.feed import SceneFeed
@@ -79,12 +79,8 @@ class Server:
         self.feed = SceneFeed(self.scene, self.exchange, self.arena, self.feedback, config.scene.local_radius, config.scene.refresh_hz)
         self.stats = Stats(self.period_ns)
         self.edge = Edge(self.ring, self.control, [self.stats, *sinks], interval_s=c.edge_interval_us * 1e-6)
-        # Threads made from here on (zenoh's, the feed, the edge, child processes) inherit the
-        # creating thread's CPU affinity: keep them all off the servo's CPU.
-        self._affinity = os.sched_getaffinity(0)
         self.servo_cpu = self.pinned_cpu(config)
-        if self.servo_cpu is not None:
-            os.sched_setaffinity(0, self._affinity - {self.servo_cpu})
+        self._affinity: set[int] | None = None  # the calling thread's, while start() has it off the servo's CPU
         self.ticks = 0
         self.attachments: list = []  # things with start() and close(), e.g. the zenoh bridge
         self.warnings: list[str] = []
@@ -97,6 +93,10 @@ class Server:
         self.failed: OmniError | None = None  # the failure that stopped the run, if one did
         self._started: list = []  # the attachments started so far, to close on the way out
         self._opened = False  # the driver is open: close it on the way out
+        self.policy_applied = threading.Event()  # the servo thread is pinned and scheduled
+        self.servo_tid: int | None = None
+        self.keeper = None  # the process that keeps the servo's CPU from idling (servo.keep_cpu_busy)
+        self.servo_switches: dict[str, float] = {}  # the servo thread's context switches per second
         self._thread = threading.Thread(target=self._loop, name="omni-servo", daemon=True)
 
     def attach(self, sink_and_service) -> None:
@@ -125,20 +125,22 @@ class Server:
     def _loop(self) -> None:
         c = self.config.servo
         try:
-            if self.servo_cpu is not None:
-                try:
-                    os.sched_setaffinity(0, {self.servo_cpu})  # this thread only: affinity is per thread
-                except OSError as e:
-                    self.warnings.append(f"could not pin the loop to CPU {self.servo_cpu}: {e}")
-            if c.sched_fifo:
-                try:
-                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-                except PermissionError:
-                    self.warnings.append("SCHED_FIFO not permitted; running SCHED_OTHER")
+            self.servo_tid = scheduling.current_tid()
+            if self.servo_cpu is not None and (warning := scheduling.pin_thread(self.servo_cpu)):
+                self.warnings.append(warning)
+            if c.sched_fifo and (warning := scheduling.make_realtime(c.priority)):
+                self.warnings.append(warning)
+            scheduling.tight_timer()
+            self.policy_applied.set()
             args = self._args()
+            before, t0 = scheduling.status(self.servo_tid), time.monotonic()
             self.ticks = self.driver.run_scheduled(ScheduledLoop(args)) if self.driver.owns_clock else L.run_loop(args)
+            after, seconds = scheduling.status(self.servo_tid), time.monotonic() - t0
+            self.servo_switches = {key: (after[key] - before[key]) / max(seconds, 1e-9) for key in ("voluntary", "involuntary")}
         except BaseException as e:
             self.loop_error = e
+        finally:
+            self.policy_applied.set()
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -154,7 +156,17 @@ class Server:
     def start(self, duration_s: float | None = None) -> None:
         """Open the device and start the threads and attachments. If a part fails to start, what
         did start is stopped again (the force ramps out) and a ComponentError names the part."""
-        clock.SERVO_CPU[:] = [] if self.servo_cpu is None else [self.servo_cpu]
+        scheduling.SERVO_CPU[:] = [] if self.servo_cpu is None else [self.servo_cpu]
+        if self.servo_cpu is not None and self._affinity is None:
+            # Threads and processes made from here on (the feed, the edge, zenoh's) inherit the
+            # creating thread's CPU affinity: keep them all off the servo's CPU.
+            self._affinity = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, self._affinity - {self.servo_cpu})
+        c = self.config.servo
+        if c.lock_memory and (warning := scheduling.lock_memory()):
+            self.warnings.append(warning)
+        if c.keep_cpu_busy and c.mode == "sleep" and self.servo_cpu is not None and self.keeper is None:
+            self.keeper = scheduling.start_keeper(self.servo_cpu)
         if duration_s is not None:
             self.control.i8[L.CT.max_ticks] = int(round(duration_s * 1e9 / self.period_ns))
         self.compile()
@@ -176,6 +188,9 @@ class Server:
                 part = component(a)
                 a.start()
                 self._started.append(a)
+            self.policy_applied.wait(10.0)
+            # Every other thread, those made before the server (zenoh's, numba's) too.
+            scheduling.clear_cpu(self.servo_cpu, keep=self.servo_tid, reset_policy=not self.driver.owns_clock)
         except BaseException as e:
             self._shutdown()
             if isinstance(e, OmniError):
@@ -222,7 +237,15 @@ class Server:
         if self._opened:
             self._opened = False
             self.driver.close()
-        os.sched_setaffinity(0, self._affinity)
+        if self._affinity is not None:
+            os.sched_setaffinity(0, self._affinity)
+            self._affinity = None
+        if self.config.servo.lock_memory:
+            scheduling.unlock_memory()
+        if self.keeper is not None:
+            self.keeper.kill()
+            self.keeper.wait()
+            self.keeper = None
 
     def failure(self) -> OmniError | None:
         """The first failed part that must stop the run, or None. The recorder is not one: a
@@ -261,6 +284,8 @@ class Server:
             if isinstance(a, Feeder):  # what a slow consumer lost to the ring, its own loss alone
                 s.setdefault("dropped_by", {})[a.component] = a.missed
         s["scene_refreshes"] = self.feed.refreshes
+        if self.servo_switches:
+            s["servo_context_switches_per_s"] = self.servo_switches
         if (error := self.driver.take_error()) is not None:
             s["driver_error"] = str(error)
         s["exit"] = {L.EXIT_MAX_TICKS: "duration reached", L.EXIT_STOP: "stop requested"}.get(int(self.control.i8[L.CT.exit]), "not stopped")

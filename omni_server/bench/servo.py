@@ -5,12 +5,17 @@ labyrinth-style path, pressing on the surface) while the edge drains the ring. A
 it in blocks, in the same run, a bare numba loop busy-waits to the same deadlines doing nothing:
 what it misses is the shared machine's preemption, which no loop can beat. Figures: period error
 (start minus deadline) p50/p99/p99.9/max, missed deadlines (``clock.missed_deadlines``),
-compute per tick, scene-thread refresh rate, ring records dropped.
+compute per tick, scene-thread refresh rate, ring records dropped, and the servo thread's
+involuntary context switches per second (from /proc). ``--load`` repeats it beside loads it
+starts and stops itself: two busy processes, and a memory- and IO-heavy one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import replace
@@ -24,6 +29,8 @@ from ..drivers import scripts
 from ..drivers.sim import SimDriver
 from ..scene import load_scene
 from ..server import REPO, Server
+from ..servo import scheduling
+from ..servo.params import spin_ns
 from ..servo.clock import missed_deadlines, monotonic_ns, next_deadline, wait_until
 
 
@@ -40,18 +47,28 @@ def bare_loop(period_ns, ticks, spin_ns, errors):
 
 
 def _bare_block(config: Config, period: int, ticks: int, spin: int) -> np.ndarray:
-    """The bare loop on a thread placed as the servo's would be (same CPU pinning)."""
+    """The bare loop on a thread placed and scheduled as the servo's would be, with the keeper."""
     errors = np.empty(ticks, dtype=np.int64)
     cpu = Server.pinned_cpu(config)
 
     def body():
         if cpu is not None:
-            os.sched_setaffinity(0, {cpu})
+            scheduling.pin_thread(cpu)
+        if config.servo.sched_fifo:
+            scheduling.make_realtime(config.servo.priority)
+        scheduling.tight_timer()
         bare_loop(period, ticks, spin, errors)
 
-    t = threading.Thread(target=body)
-    t.start()
-    t.join()
+    c = config.servo
+    keeper = scheduling.start_keeper(cpu) if c.keep_cpu_busy and c.mode == "sleep" and cpu is not None else None  # as the server's
+    try:
+        t = threading.Thread(target=body)
+        t.start()
+        t.join()
+    finally:
+        if keeper is not None:
+            keeper.kill()
+            keeper.wait()
     return errors
 
 
@@ -109,12 +126,13 @@ class _Blocks:
 def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) -> dict:
     cfg = replace(config, servo=replace(config.servo, rate_hz=rate_hz))
     period = int(round(1e9 / rate_hz))
-    spin = 2 * period if cfg.servo.mode == "busy" else int(cfg.servo.spin_us * 1e3)
+    spin = spin_ns(cfg.servo, period)  # the servo's own
     runner = _Blocks(cfg, scene, block_s)
-    servo_err, bare_err, compute50, compute99, refresh, dropped = [], [], [], [], [], 0
+    servo_err, bare_err, compute50, compute99, refresh, dropped, switches = [], [], [], [], [], 0, []
     for _ in range(blocks):
         err, summary = runner.run(block_s)
         servo_err.append(err)
+        switches.append(summary.get("servo_context_switches_per_s", {}).get("involuntary", float("nan")))
         compute50.append(summary["compute_us"]["p50"])
         compute99.append(summary["compute_us"]["p99"])
         refresh.append(summary["refresh_hz"])
@@ -131,7 +149,59 @@ def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) 
         "p99.9_ratio_to_bare": servo["period_error_us"]["p99.9"] / max(floor["period_error_us"]["p99.9"], 1e-3),
         "scene_refresh_hz": float(np.median(refresh)),
         "ring_records_dropped": dropped,
+        "servo_involuntary_switches_per_s": float(np.median(switches)),
     }
+
+
+#: The loads ``--load`` runs beside the servo, as Python programs: what a laptop running a 3D
+#: view, a game engine or a build beside the server looks like.
+BUSY = "while True: pass"
+MEMORY_AND_IO = """
+import os, tempfile
+buf = bytearray(256 << 20)
+fd, path = tempfile.mkstemp(prefix="omni-load-")
+os.close(fd)
+n = 0
+try:
+    while True:
+        n += 1
+        buf[:: 4096] = bytes([n % 256]) * len(range(0, len(buf), 4096))  # dirty every page
+        with open(path, "wb") as f:
+            f.write(buf[: 64 << 20])
+            f.flush()
+            os.fsync(f.fileno())
+        with open(path, "rb") as f:
+            f.read()
+finally:
+    os.unlink(path)
+"""
+LOADS = {"idle": (), "two busy processes": (BUSY, BUSY), "memory and IO": (MEMORY_AND_IO,)}
+
+
+@contextlib.contextmanager
+def load(name: str):
+    """Run the load ``name`` (LOADS) in processes of its own while the block runs."""
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for code in LOADS[name]]
+    try:
+        time.sleep(0.5 if procs else 0.0)  # let them get going
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
+def under_load(config: Config, scene, blocks: int, block_s: float) -> dict:
+    """The servo and the bare loop, alternated, at 1 kHz under each load, and at 4 kHz beside
+    two busy processes."""
+    out = {}
+    for name in LOADS:
+        with load(name):
+            out[f"1kHz, {name}"] = compare(config, scene, 1000.0, blocks, block_s)
+    with load("two busy processes"):
+        out["4kHz, two busy processes"] = compare(config, scene, 4000.0, blocks, block_s)
+    return out
 
 
 def on_device(config: Config, seconds: float) -> dict:
@@ -162,6 +232,10 @@ def run(config: Config, args) -> dict:
                          "compute_p99_us_max": 50, "ring_records_dropped": 0},
         "targets_4kHz": {"missed_share_max": 1e-3},
     }  # fmt: skip
+    if getattr(args, "load", False):
+        result["loaded"] = under_load(config, scene, 1 if quick else 2, 2.0 if quick else 7.5)
+        result["targets_loaded"] = {"1kHz idle: excess_missed_share_max": 1e-4, "1kHz two busy: missed_share_max": 5e-3,
+                                    "1kHz two busy: period_error_p99_us_max": 50, "4kHz two busy: missed_share_max": 1e-2}  # fmt: skip
     if getattr(args, "scheduling", False):
         result["scheduling_1kHz"] = {
             name: compare(replace(config, servo=replace(config.servo, **kw)), scene, 1000.0, 1 if quick else 2, s1)

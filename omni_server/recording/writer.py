@@ -25,7 +25,8 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from .. import __version__, faults
 from ..errors import describe
-from ..servo.clock import python_monotonic_ns, yield_to_servo
+from ..servo.clock import python_monotonic_ns
+from ..servo.scheduling import yield_to_servo
 from ..servo.loop import CT, EXIT_MAX_TICKS, EXIT_STOP
 from . import foxglove, ticks
 

@@ -6,9 +6,6 @@ rather than a ctypes pointer, so the functions that use them can be cached (``ca
 
 from __future__ import annotations
 
-import ctypes
-import os
-import threading
 import time
 
 import numpy as np
@@ -76,29 +73,6 @@ def wait_until(deadline_ns, spin_ns, ts):
     return now
 
 
-#: Niceness of the helper threads without a deadline of their own (edge feeders, recorder): on a
-#: 2-core machine they share a core with the busy-waiting servo now and then, and should lose
-#: those contests.
-HELPER_NICENESS = 5
-
-
-#: The CPU the servo thread is pinned to, if any: helper threads keep off it.
-SERVO_CPU: list[int] = []
-
-
-def yield_to_servo(niceness: int = HELPER_NICENESS) -> None:
-    """Set the calling thread's niceness (Linux: niceness is per thread) and, when the servo is
-    pinned, keep the thread off the servo's CPU."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
-        if SERVO_CPU:
-            others = os.sched_getaffinity(0) - set(SERVO_CPU)
-            if others:
-                os.sched_setaffinity(0, others)
-    except (OSError, AttributeError):
-        pass  # not permitted or not Linux: keep the defaults
-
-
 @njit(cache=True, nogil=True)
 def next_deadline(deadline_ns, started_ns, period_ns):
     """The deadline after ``deadline_ns`` for a tick that started at ``started_ns``. After a stall
@@ -114,18 +88,6 @@ def missed_deadlines(period_errors_ns, period_ns: int) -> int:
     k periods and more late accounts for k (itself late, and the k - 1 skipped after it)."""
     e = np.asarray(period_errors_ns)
     return int(np.sum(np.maximum(e, 0) // period_ns))
-
-
-PR_SET_TIMERSLACK = 29  # <linux/prctl.h>
-
-
-def tight_timer() -> None:
-    """Let this thread's sleeps end within 1 us of their time instead of Linux's default 50 us
-    slack (the edge thread sleeps hundreds of microseconds between drains)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass  # not Linux: keep the default
 
 
 def python_monotonic_ns() -> int:

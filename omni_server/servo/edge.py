@@ -21,7 +21,8 @@ from typing import Callable
 import numpy as np
 
 from .. import faults
-from .clock import missed_deadlines, python_monotonic_ns, tight_timer, yield_to_servo
+from .clock import missed_deadlines, python_monotonic_ns
+from .scheduling import tight_timer, yield_to_servo
 from .histogram import Histogram
 from .loop import CT
 from .record import TICK_DTYPE

@@ -16,7 +16,8 @@ import time
 import numpy as np
 
 from ..rendering.layout import limit_materials
-from .clock import python_monotonic_ns, yield_to_servo
+from .clock import python_monotonic_ns
+from .scheduling import yield_to_servo
 from .shared import FB, FEEDBACK, GeometryExchange, MeshArena, feedback_snapshot
 
 

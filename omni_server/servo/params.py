@@ -10,6 +10,18 @@ from ..rendering.safety import SP, safety_params
 from . import loop as L
 
 
+#: In sleep mode the loop sleeps at least this share of each period: a SCHED_FIFO thread that
+#: never sleeps is throttled by the kernel (sched_rt_runtime_us, 95 %) for 50 ms each second.
+MIN_SLEEP_SHARE = 0.2
+
+
+def spin_ns(c, period_ns: int) -> int:
+    """How long before each deadline the loop stops sleeping and spins (``servo`` settings ``c``)."""
+    if c.mode == "busy":
+        return 2 * period_ns
+    return int(min(c.spin_us * 1e3, (1.0 - MIN_SLEEP_SHARE) * period_ns))
+
+
 def servo_arrays(config: Config) -> tuple[np.ndarray, np.ndarray]:
     """The loop's control words (servo/loop.py CONTROL) and safety parameters for ``config``."""
     c = config.servo
@@ -17,7 +29,7 @@ def servo_arrays(config: Config) -> tuple[np.ndarray, np.ndarray]:
     ctl = L.CONTROL.new()
     ctl.i8[L.CT.max_ticks] = -1
     ctl.i8[L.CT.period_ns] = period_ns
-    ctl.i8[L.CT.spin_ns] = 2 * period_ns if c.mode == "busy" else c.spin_us * 1e3
+    ctl.i8[L.CT.spin_ns] = spin_ns(c, period_ns)
     ctl.i8[L.CT.edge_timeout_ns] = c.edge_timeout_ms * 1e6
     ctl.i8[L.CT.stale_ns] = c.stale_geometry_ms * 1e6
     ctl.i8[L.CT.overrun_streak] = c.overrun_streak

@@ -1,0 +1,152 @@
+"""The servo's scheduling: the chosen policy is applied where it is permitted, the server says so in
+one line where it is not, and no other thread of the process runs on the servo's CPU. Timing is
+measured by ``omni-server bench servo --load``, never asserted here."""
+
+import ctypes
+import os
+import resource
+import subprocess
+import threading
+import time
+
+import pytest
+
+from omni_server.config import load_config
+from omni_server.server import Server
+from omni_server.servo import scheduling
+from omni_server.servo.loop import CT
+from omni_server.transport.bridge import ZenohBridge
+
+from .conftest import cli_command, run_cli
+from .test_zenoh import endpoint, free_port
+
+CAP_SYS_NICE = 23  # <linux/capability.h>
+PR_CAPBSET_DROP = 24  # <linux/prctl.h>
+
+
+def fifo_permitted() -> bool:
+    """Whether this process may make a thread SCHED_FIFO (tried on a thread of its own)."""
+    result = []
+
+    def attempt():
+        result.append(scheduling.make_realtime(10) is None)
+
+    t = threading.Thread(target=attempt)
+    t.start()
+    t.join()
+    return result[0]
+
+
+def running(server):
+    server.start(duration_s=30.0)
+    while server.control.i8[CT.ticks] < 200:
+        time.sleep(0.005)
+    return server
+
+
+def test_the_servo_thread_runs_the_chosen_policy_where_it_is_permitted():
+    server = running(Server(load_config(None, ["zenoh.enabled=false"])))
+    try:
+        tid, c = server.servo_tid, server.config.servo
+        assert c.sched_fifo and c.lock_memory  # the defaults
+        if fifo_permitted():
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+            assert os.sched_getparam(tid).sched_priority == c.priority
+            assert scheduling.FALLBACK not in server.warnings
+        else:
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER and scheduling.FALLBACK in server.warnings
+        if server.servo_cpu is not None:
+            assert os.sched_getaffinity(tid) == {server.servo_cpu}
+        locked = int(open("/proc/self/status").read().split("VmLck:")[1].split()[0])  # kB
+        assert locked > 0 or any("memory not locked" in w for w in server.warnings)
+    finally:
+        summary = server.stop()
+    assert summary["servo_context_switches_per_s"]["involuntary"] >= 0
+
+
+def test_without_permission_the_server_warns_once_and_runs_sched_other():
+    def unprivileged():
+        # No CAP_SYS_NICE after exec, and no real-time priority by rlimit: as an ordinary user.
+        if ctypes.CDLL(None, use_errno=True).prctl(PR_CAPBSET_DROP, CAP_SYS_NICE, 0, 0, 0) != 0 and os.geteuid() == 0:
+            raise OSError("cannot drop CAP_SYS_NICE")
+        resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+
+    r = run_cli("run", "--duration", "1", "--set", "zenoh.enabled=false", timeout=300, preexec_fn=unprivileged)
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "SCHED_FIFO" in ln]
+    assert lines == [f"omni-server: warning: {scheduling.FALLBACK}"], r.stderr
+    for what in ("CAP_SYS_NICE", "limits.conf", "CPUSchedulingPolicy"):
+        assert what in lines[0]
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the servo is pinned only with two CPUs or more")
+def test_no_thread_but_the_servos_runs_on_the_servos_cpu():
+    # A thread made before the server, with the whole machine allowed, and the zenoh bridge's.
+    early = threading.Event()
+    before = threading.Thread(target=early.wait, daemon=True)
+    before.start()
+    port = free_port()
+    config = load_config(None, [f'zenoh.listen=["{endpoint(port)}"]'])
+    server = Server(config)
+    server.attach(ZenohBridge(server, config.zenoh))
+    running(server)
+    try:
+        cpu = server.servo_cpu
+        assert cpu is not None
+        seen = 0
+        for tid in scheduling.threads():
+            allowed = os.sched_getaffinity(tid)
+            if tid == server.servo_tid:
+                assert allowed == {cpu}
+            else:
+                assert cpu not in allowed, (tid, scheduling.status(tid)["name"], allowed)
+                seen += 1
+        assert seen >= 5  # main, the early thread, scene, edge, the bridge's feeder, zenoh's own
+        assert cpu not in os.sched_getaffinity(before.native_id)
+    finally:
+        server.stop()
+        early.set()
+
+
+def children(pid: int) -> list[int]:
+    out = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        out += [int(c) for c in open(f"/proc/{pid}/task/{tid}/children").read().split()]
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        return open(f"/proc/{pid}/stat").read().split(")")[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the servo is pinned only with two CPUs or more")
+def test_the_keeper_idles_on_the_servos_cpu_and_dies_with_the_server():
+    server = running(Server(load_config(None, ["zenoh.enabled=false"])))
+    try:
+        keeper = server.keeper.pid
+        assert os.sched_getaffinity(keeper) == {server.servo_cpu}
+        assert os.sched_getscheduler(keeper) == os.SCHED_IDLE
+    finally:
+        server.stop()
+    assert not alive(keeper)
+    # A server killed outright takes its keeper with it.
+    proc = subprocess.Popen(cli_command("run", "--duration", "60", "--set", "zenoh.enabled=false"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while not proc.stdout.readline().startswith("first tick"):
+            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
+        (keeper,) = children(proc.pid)
+        assert alive(keeper)
+        proc.kill()
+        proc.wait(10)
+        for _ in range(100):
+            if not alive(keeper):
+                break
+            time.sleep(0.02)
+        assert not alive(keeper)
+    finally:
+        proc.kill()
