@@ -115,6 +115,12 @@ class ServoConfig:
     pin: bool = setting(True, doc="pin the loop thread to one CPU and keep the other threads off it")
     cpu: int = setting(-1, ge=-1, le=1023, doc="the CPU to pin to; -1: the last one available")
 
+    @property
+    def realtime(self) -> bool:
+        """SCHED_FIFO is asked for, and the loop sleeps: a real-time thread that never sleeps
+        is throttled by the kernel (sched_rt_runtime_us) for 50 ms each second."""
+        return self.sched_fifo and self.mode == "sleep"
+
 
 @dataclass(frozen=True)
 class DriverConfig:

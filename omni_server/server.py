@@ -65,7 +65,8 @@ class Server:
         self.scene = scene if scene is not None else load_scene(resolve(config.scene.path, config_dir), config.device, self.scene_limits)
         self.driver = driver if driver is not None else driver_class(config.driver.kind).from_config(config, self.scene)
         self.arm = config.device.arm
-        self.control, self.safety = servo_arrays(config)
+        self.servo_cpu = self.pinned_cpu(config)
+        self.control, self.safety = servo_arrays(config, pinned=self.servo_cpu is not None)
         self.limits = limits_in_force(config, {})  # the device's own join them once it is open
         self.feedback = FEEDBACK.new()  # the tip and proxy are set at start, once the device is open
         self.feedback.i8[FB.tick] = -1
@@ -79,7 +80,6 @@ class Server:
         self.feed = SceneFeed(self.scene, self.exchange, self.arena, self.feedback, config.scene.local_radius, config.scene.refresh_hz)
         self.stats = Stats(self.period_ns)
         self.edge = Edge(self.ring, self.control, [self.stats, *sinks], interval_s=c.edge_interval_us * 1e-6)
-        self.servo_cpu = self.pinned_cpu(config)
         self._affinity: set[int] | None = None  # the calling thread's, while start() has it off the servo's CPU
         self.ticks = 0
         self.attachments: list = []  # things with start() and close(), e.g. the zenoh bridge
@@ -103,7 +103,7 @@ class Server:
         """Add a sink that also has start() and close() (a publisher). It gets the ticks on its own
         thread from its own reader of the ring (servo/edge.py ``Feeder``), so however slow it is,
         it holds up nothing else."""
-        self.attachments.append(Feeder(self.ring, sink_and_service, self.config.servo.edge_interval_us * 1e-6))
+        self.attachments.append(Feeder(self.ring, sink_and_service, self.config.servo.edge_interval_us * 1e-6, self.period_ns))
 
     def add_service(self, service) -> None:
         """Add something with start() and close() that reads the ring on its own (a recorder)."""
@@ -128,7 +128,7 @@ class Server:
             self.servo_tid = scheduling.current_tid()
             if self.servo_cpu is not None and (warning := scheduling.pin_thread(self.servo_cpu)):
                 self.warnings.append(warning)
-            if c.sched_fifo and (warning := scheduling.make_realtime(c.priority)):
+            if c.realtime and (warning := scheduling.make_realtime(c.priority)):
                 self.warnings.append(warning)
             scheduling.tight_timer()
             self.policy_applied.set()
@@ -148,7 +148,7 @@ class Server:
     def pinned_cpu(config: Config) -> int | None:
         """The CPU the loop will be pinned to, or None."""
         c = config.servo
-        cpus = sorted(os.sched_getaffinity(0))
+        cpus = sorted(scheduling.PROCESS_CPUS)
         if not c.pin or len(cpus) < 2:
             return None
         return c.cpu if c.cpu >= 0 else cpus[-1]
@@ -161,7 +161,7 @@ class Server:
             # Threads and processes made from here on (the feed, the edge, zenoh's) inherit the
             # creating thread's CPU affinity: keep them all off the servo's CPU.
             self._affinity = os.sched_getaffinity(0)
-            os.sched_setaffinity(0, self._affinity - {self.servo_cpu})
+            os.sched_setaffinity(0, set(scheduling.PROCESS_CPUS) - {self.servo_cpu})
         c = self.config.servo
         if c.lock_memory and (warning := scheduling.lock_memory()):
             self.warnings.append(warning)
@@ -240,6 +240,7 @@ class Server:
         if self._affinity is not None:
             os.sched_setaffinity(0, self._affinity)
             self._affinity = None
+        scheduling.SERVO_CPU[:] = []  # helpers made from now on may use every CPU again
         if self.config.servo.lock_memory:
             scheduling.unlock_memory()
         if self.keeper is not None:

@@ -15,6 +15,7 @@ from omni_server.config import load_config
 from omni_server.server import Server
 from omni_server.servo import scheduling
 from omni_server.servo.loop import CT
+from omni_server.servo.params import UNPINNED_SPIN_NS
 from omni_server.transport.bridge import ZenohBridge
 
 from .conftest import cli_command, run_cli
@@ -150,3 +151,36 @@ def test_the_keeper_idles_on_the_servos_cpu_and_dies_with_the_server():
         assert not alive(keeper)
     finally:
         proc.kill()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the servo is pinned only with two CPUs or more")
+def test_a_caller_confined_to_one_cpu_still_gets_a_pinned_servo():
+    # A thread that once ran a helper's body (yield_to_servo) is confined off the servo's CPU; the
+    # next server it makes must still pin its servo, and put the caller back as it found it.
+    everything = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(everything)})
+    try:
+        server = running(Server(load_config(None, ["zenoh.enabled=false"])))
+        try:
+            assert server.servo_cpu == max(scheduling.PROCESS_CPUS)
+            assert os.sched_getaffinity(server.servo_tid) == {server.servo_cpu}
+        finally:
+            server.stop()
+        assert os.sched_getaffinity(0) == {min(everything)}
+        assert scheduling.SERVO_CPU == []
+    finally:
+        os.sched_setaffinity(0, everything)
+
+
+def test_a_real_time_loop_without_a_cpu_of_its_own_spins_briefly_and_a_busy_loop_is_never_real_time():
+    unpinned = Server(load_config(None, ["zenoh.enabled=false", "servo.pin=false"]))
+    assert unpinned.servo_cpu is None and unpinned.control.i8[CT.spin_ns] == UNPINNED_SPIN_NS
+    if len(scheduling.PROCESS_CPUS) > 1:
+        pinned = Server(load_config(None, ["zenoh.enabled=false"]))
+        assert pinned.control.i8[CT.spin_ns] == 600_000  # servo.spin_us
+    busy = running(Server(load_config(None, ["zenoh.enabled=false", "servo.mode=\"busy\""])))
+    try:
+        assert os.sched_getscheduler(busy.servo_tid) == os.SCHED_OTHER
+        assert busy.control.i8[CT.spin_ns] >= busy.period_ns
+    finally:
+        busy.stop()

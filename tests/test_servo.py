@@ -189,3 +189,26 @@ def test_parameters_reach_the_running_loop_without_recompiling():
     after = records[records["tick"] > 2600]
     assert np.linalg.norm(before["force"], axis=1).max() > 0.9
     assert np.linalg.norm(after["force"], axis=1).max() <= 0.4
+
+
+def test_a_feeder_wakes_when_the_next_record_is_due():
+    from omni_server.servo.edge import Feeder
+
+    class Sink:
+        def __call__(self, batch):
+            pass
+
+    period = 1_000_000
+    feeder = Feeder(Ring(1024), Sink(), interval_s=100e-6, period_ns=period)
+    assert feeder.pause_s(np.zeros(0, dtype=TICK_DTYPE)) == 100e-6  # nothing came: poll
+    batch = np.zeros(3, dtype=TICK_DTYPE)
+    now = time.monotonic_ns()
+    batch["t_ns"] = now - 400_000, now - 300_000, now - 200_000  # the last tick began 0.2 ms ago
+    batch["compute_ns"][-1] = 15_000
+    pause = feeder.pause_s(batch)
+    due = 0.8e-3 + 15e-6 + Feeder.FOLLOW_MARGIN_NS * 1e-9  # a period after it, its compute, the margin
+    assert due - 1e-3 < pause <= due  # (less the time since ``now``)
+    batch["t_ns"][-1] = now - 5 * period  # overdue: drain again at once
+    assert feeder.pause_s(batch) == 0.0
+    batch["t_ns"][-1] = now + 5 * period  # never more than a period
+    assert feeder.pause_s(batch) == period * 1e-9

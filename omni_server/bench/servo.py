@@ -54,7 +54,7 @@ def _bare_block(config: Config, period: int, ticks: int, spin: int) -> np.ndarra
     def body():
         if cpu is not None:
             scheduling.pin_thread(cpu)
-        if config.servo.sched_fifo:
+        if config.servo.realtime:
             scheduling.make_realtime(config.servo.priority)
         scheduling.tight_timer()
         bare_loop(period, ticks, spin, errors)
@@ -126,7 +126,7 @@ class _Blocks:
 def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) -> dict:
     cfg = replace(config, servo=replace(config.servo, rate_hz=rate_hz))
     period = int(round(1e9 / rate_hz))
-    spin = spin_ns(cfg.servo, period)  # the servo's own
+    spin = spin_ns(cfg.servo, period, Server.pinned_cpu(cfg) is not None)  # the servo's own
     runner = _Blocks(cfg, scene, block_s)
     servo_err, bare_err, compute50, compute99, refresh, dropped, switches = [], [], [], [], [], 0, []
     for _ in range(blocks):

@@ -88,10 +88,18 @@ class Stats:
 class Feeder:
     """Runs ``service`` (a sink with start() and close()) on its own thread with its own reader of
     the ring. Records it falls a whole ring behind on are lost to it alone and counted in
-    ``missed``; if it raises, ``error`` says why and it stops."""
+    ``missed``; if it raises, ``error`` says why and it stops.
 
-    def __init__(self, ring: Ring, service, interval_s: float = 0.002):
-        self.service, self.interval = service, interval_s
+    It wakes when the next record is due, not on a fixed poll: the last record's start, plus a
+    period (``period_ns``), plus that tick's compute time, plus ``FOLLOW_MARGIN_NS``. A record
+    that is not there yet is polled for every ``interval_s``. A subscriber sees each tick a
+    poll's worth sooner, and the helper CPU wakes once a tick instead of once a poll."""
+
+    #: Slack for the next tick's compute time and the sleep's overshoot.
+    FOLLOW_MARGIN_NS = 20_000
+
+    def __init__(self, ring: Ring, service, interval_s: float, period_ns: int):
+        self.service, self.interval, self.period_ns = service, interval_s, period_ns
         self.reader = ring.reader(start=0)
         self.component = getattr(service, "component", type(service).__name__)
         self.error: Exception | None = None
@@ -116,17 +124,26 @@ class Feeder:
             self._pump()
         self.service.close()
 
-    def _pump(self) -> None:
+    def _pump(self) -> np.ndarray:
         batch = self.reader.drain()
         if len(batch):
             self.service(batch)
+        return batch
+
+    def pause_s(self, batch: np.ndarray) -> float:
+        """How long to sleep after handing over ``batch``: until the next record is due."""
+        if not len(batch):
+            return self.interval
+        last = batch[-1]
+        due = int(last["t_ns"]) + self.period_ns + int(last["compute_ns"]) + self.FOLLOW_MARGIN_NS
+        return min(max(due - python_monotonic_ns(), 0) * 1e-9, self.period_ns * 1e-9)
 
     def _run(self) -> None:
         yield_to_servo()
+        tight_timer()
         try:
             while not self._stop.is_set():
-                self._pump()
-                time.sleep(self.interval)
+                time.sleep(self.pause_s(self._pump()))
         except Exception as e:  # the server stops on it and says why
             self.error = e
 

@@ -14,22 +14,29 @@ from . import loop as L
 #: never sleeps is throttled by the kernel (sched_rt_runtime_us, 95 %) for 50 ms each second.
 MIN_SLEEP_SHARE = 0.2
 
+#: A real-time loop with no CPU of its own spins at most this long: its spin would take the CPU
+#: from the server's own threads, which share it.
+UNPINNED_SPIN_NS = 100_000
 
-def spin_ns(c, period_ns: int) -> int:
-    """How long before each deadline the loop stops sleeping and spins (``servo`` settings ``c``)."""
+
+def spin_ns(c, period_ns: int, pinned: bool) -> int:
+    """How long before each deadline the loop stops sleeping and spins (``servo`` settings ``c``;
+    ``pinned``: the loop has a CPU of its own)."""
     if c.mode == "busy":
         return 2 * period_ns
-    return int(min(c.spin_us * 1e3, (1.0 - MIN_SLEEP_SHARE) * period_ns))
+    spin = int(min(c.spin_us * 1e3, (1.0 - MIN_SLEEP_SHARE) * period_ns))
+    return spin if pinned or not c.realtime else min(spin, UNPINNED_SPIN_NS)
 
 
-def servo_arrays(config: Config) -> tuple[np.ndarray, np.ndarray]:
-    """The loop's control words (servo/loop.py CONTROL) and safety parameters for ``config``."""
+def servo_arrays(config: Config, pinned: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The loop's control words (servo/loop.py CONTROL) and safety parameters for ``config``
+    (``pinned``: the loop will have a CPU of its own)."""
     c = config.servo
     period_ns = int(round(1e9 / c.rate_hz))
     ctl = L.CONTROL.new()
     ctl.i8[L.CT.max_ticks] = -1
     ctl.i8[L.CT.period_ns] = period_ns
-    ctl.i8[L.CT.spin_ns] = spin_ns(c, period_ns)
+    ctl.i8[L.CT.spin_ns] = spin_ns(c, period_ns, pinned)
     ctl.i8[L.CT.edge_timeout_ns] = c.edge_timeout_ms * 1e6
     ctl.i8[L.CT.stale_ns] = c.stale_geometry_ms * 1e6
     ctl.i8[L.CT.overrun_streak] = c.overrun_streak

@@ -123,6 +123,10 @@ def status(tid: int) -> dict:
 HELPER_NICENESS = 5
 
 
+#: The CPUs this process may use, as it started: the servo's CPU is chosen from these, whatever
+#: a thread's own affinity has become since.
+PROCESS_CPUS: frozenset[int] = frozenset(os.sched_getaffinity(0))
+
 #: The CPU the servo thread is pinned to, if any: helper threads keep off it.
 SERVO_CPU: list[int] = []
 
