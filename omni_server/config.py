@@ -104,7 +104,7 @@ class ServoConfig:
     velocity_filter_hz: float = setting(80.0, gt=0.0, le=2000.0, doc="cut-off of the joint velocity filter (Hz)")
     overrun_streak: int = setting(5, ge=1, le=1000, doc="this many late ticks in a row zero the force")
     stale_geometry_ms: float = setting(50.0, gt=0.0, le=1000.0, doc="the scene thread silent this long zeroes the force (ms)")
-    edge_interval_us: float = setting(100.0, ge=50.0, le=20000.0, doc="the edge thread drains the ring this often (us)")
+    edge_interval_us: float = setting(5000.0, ge=50.0, le=20000.0, doc="the edge thread (statistics, the watchdog's feed) drains the ring this often (us)")
     edge_timeout_ms: float = setting(2000.0, ge=0.0, le=60000.0, doc="edge thread silent this long zeroes the force; 0 off (ms)")
     passivity: bool = setting(False, doc="time-domain passivity controller (Hannaford & Ryu 2002)")
     ring_size: int = setting(1 << 16, ge=1024, le=1 << 24, doc="tick records held for the edge")

@@ -103,7 +103,7 @@ class Server:
         """Add a sink that also has start() and close() (a publisher). It gets the ticks on its own
         thread from its own reader of the ring (servo/edge.py ``Feeder``), so however slow it is,
         it holds up nothing else."""
-        self.attachments.append(Feeder(self.ring, sink_and_service, self.config.servo.edge_interval_us * 1e-6, self.period_ns))
+        self.attachments.append(Feeder(self.ring, sink_and_service, self.period_ns))
 
     def add_service(self, service) -> None:
         """Add something with start() and close() that reads the ring on its own (a recorder)."""
@@ -126,6 +126,7 @@ class Server:
         c = self.config.servo
         try:
             self.servo_tid = scheduling.current_tid()
+            scheduling.name_thread()
             if self.servo_cpu is not None and (warning := scheduling.pin_thread(self.servo_cpu)):
                 self.warnings.append(warning)
             if c.realtime and (warning := scheduling.make_realtime(c.priority)):

@@ -1,5 +1,6 @@
 """The servo engine in-process: the simulated device pressing, tracing and failing, for real time."""
 
+import threading
 import time
 
 import numpy as np
@@ -191,24 +192,25 @@ def test_parameters_reach_the_running_loop_without_recompiling():
     assert np.linalg.norm(after["force"], axis=1).max() <= 0.4
 
 
-def test_a_feeder_wakes_when_the_next_record_is_due():
-    from omni_server.servo.edge import Feeder
+def test_a_ring_reader_waits_for_the_next_record_until_it_lands_or_its_time_is_up():
+    from omni_server.servo.clock import await_count
+    from omni_server.servo.edge import FOLLOW_MARGIN_NS, due_ns
 
-    class Sink:
-        def __call__(self, batch):
-            pass
+    last = np.zeros(1, dtype=TICK_DTYPE)[0]
+    last["t_ns"], last["compute_ns"] = 5_000_000, 15_000
+    assert due_ns(last, 1_000_000) == 6_015_000 + FOLLOW_MARGIN_NS
 
-    period = 1_000_000
-    feeder = Feeder(Ring(1024), Sink(), interval_s=100e-6, period_ns=period)
-    assert feeder.pause_s(np.zeros(0, dtype=TICK_DTYPE)) == 100e-6  # nothing came: poll
-    batch = np.zeros(3, dtype=TICK_DTYPE)
+    ts, head = np.zeros(2, dtype=np.int64), np.zeros(1, dtype=np.int64)
     now = time.monotonic_ns()
-    batch["t_ns"] = now - 400_000, now - 300_000, now - 200_000  # the last tick began 0.2 ms ago
-    batch["compute_ns"][-1] = 15_000
-    pause = feeder.pause_s(batch)
-    due = 0.8e-3 + 15e-6 + Feeder.FOLLOW_MARGIN_NS * 1e-9  # a period after it, its compute, the margin
-    assert due - 1e-3 < pause <= due  # (less the time since ``now``)
-    batch["t_ns"][-1] = now - 5 * period  # overdue: drain again at once
-    assert feeder.pause_s(batch) == 0.0
-    batch["t_ns"][-1] = now + 5 * period  # never more than a period
-    assert feeder.pause_s(batch) == period * 1e-9
+    assert await_count(head, 0, now + 2_000_000, now + 4_000_000, ts) == 0  # nothing came: it gave up ...
+    assert time.monotonic_ns() - now >= 4_000_000  # ... at its time, after sleeping until the wake time
+    head[0] = 3
+    now = time.monotonic_ns()
+    assert await_count(head, 2, 0, now + 10**9, ts) == 3  # already there: at once
+    assert time.monotonic_ns() - now < 500_000_000
+    landed = threading.Timer(0.02, lambda: head.__setitem__(0, 4))
+    landed.start()
+    now = time.monotonic_ns()
+    assert await_count(head, 3, 0, now + 10**10, ts) == 4  # it lands while the reader spins
+    assert time.monotonic_ns() - now < 5 * 10**9
+    landed.join()

@@ -15,7 +15,7 @@ from omni_server.client import Client, CommandRefused
 from omni_server.config import load_config
 from omni_server.server import Server
 from omni_server.servo.loop import CT
-from omni_server.servo.record import describe
+from omni_server.servo.record import TICK_DTYPE, describe
 from omni_server.transport import wire
 from omni_server.transport.bridge import ZenohBridge
 
@@ -255,3 +255,10 @@ def test_clients_tell_a_replay_from_a_live_device():
             assert latest is not None and latest[1] is True
     finally:
         server.stop()
+
+
+def test_state_payloads_are_the_state_messages_byte_for_byte():
+    records = np.zeros(5, dtype=TICK_DTYPE)
+    records["tick"], records["force"][:, 1] = np.arange(5), np.linspace(-1, 1, 5)
+    for flags in (0, wire.FLAG_REPLAY):
+        assert wire.state_payloads(records, wire.state_header(flags)) == [m.tobytes() for m in wire.states(records, flags)]

@@ -74,6 +74,19 @@ def wait_until(deadline_ns, spin_ns, ts):
 
 
 @njit(cache=True, nogil=True)
+def await_count(counter, count, wake_ns, until_ns, ts):
+    """Sleep (absolute) until ``wake_ns``, then spin until ``counter[0]`` exceeds ``count`` or the
+    clock reaches ``until_ns``: how a reader that follows the ring (servo/edge.py) waits for the
+    next record without holding the GIL. Returns ``counter[0]``."""
+    if wake_ns > monotonic_ns(ts):
+        ts[0], ts[1] = wake_ns // 1_000_000_000, wake_ns % 1_000_000_000
+        _clock_nanosleep(np.int32(CLOCK_MONOTONIC), np.int32(TIMER_ABSTIME), ts)
+    while counter[0] <= count and monotonic_ns(ts) < until_ns:  # the call makes the load fresh
+        pass
+    return counter[0]
+
+
+@njit(cache=True, nogil=True)
 def next_deadline(deadline_ns, started_ns, period_ns):
     """The deadline after ``deadline_ns`` for a tick that started at ``started_ns``. After a stall
     the deadlines it swallowed are skipped, not run in a burst: one preemption is one late tick."""

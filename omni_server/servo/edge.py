@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from .. import faults
-from .clock import missed_deadlines, python_monotonic_ns
+from .clock import await_count, missed_deadlines, python_monotonic_ns
 from .scheduling import tight_timer, yield_to_servo
 from .histogram import Histogram
 from .loop import CT
@@ -85,21 +85,32 @@ class Stats:
         }
 
 
+#: Slack for the next tick's compute time.
+FOLLOW_MARGIN_NS = 20_000
+
+
+def due_ns(last: np.void, period_ns: int) -> int:
+    """When the record after ``last`` should be in the ring: a period after ``last`` started,
+    plus its compute time, plus FOLLOW_MARGIN_NS."""
+    return int(last["t_ns"]) + period_ns + int(last["compute_ns"]) + FOLLOW_MARGIN_NS
+
+
 class Feeder:
     """Runs ``service`` (a sink with start() and close()) on its own thread with its own reader of
     the ring. Records it falls a whole ring behind on are lost to it alone and counted in
     ``missed``; if it raises, ``error`` says why and it stops.
 
-    It wakes when the next record is due, not on a fixed poll: the last record's start, plus a
-    period (``period_ns``), plus that tick's compute time, plus ``FOLLOW_MARGIN_NS``. A record
-    that is not there yet is polled for every ``interval_s``. A subscriber sees each tick a
-    poll's worth sooner, and the helper CPU wakes once a tick instead of once a poll."""
+    It follows the ticks rather than polling: it sleeps until EARLY_NS before the next record is
+    due (``due_ns``) and spins, without the GIL, until it lands, at most EARLY_NS past the due
+    time; a record later than that is polled for every POLL_S. The sleep's overshoot (tens of
+    microseconds, and more on a virtual CPU) is spent before the record is there, not after it,
+    and the thread wakes once a tick."""
 
-    #: Slack for the next tick's compute time and the sleep's overshoot.
-    FOLLOW_MARGIN_NS = 20_000
+    EARLY_NS = 120_000
+    POLL_S = 100e-6
 
-    def __init__(self, ring: Ring, service, interval_s: float, period_ns: int):
-        self.service, self.interval, self.period_ns = service, interval_s, period_ns
+    def __init__(self, ring: Ring, service, period_ns: int):
+        self.service, self.period_ns = service, period_ns
         self.reader = ring.reader(start=0)
         self.component = getattr(service, "component", type(service).__name__)
         self.error: Exception | None = None
@@ -130,20 +141,19 @@ class Feeder:
             self.service(batch)
         return batch
 
-    def pause_s(self, batch: np.ndarray) -> float:
-        """How long to sleep after handing over ``batch``: until the next record is due."""
-        if not len(batch):
-            return self.interval
-        last = batch[-1]
-        due = int(last["t_ns"]) + self.period_ns + int(last["compute_ns"]) + self.FOLLOW_MARGIN_NS
-        return min(max(due - python_monotonic_ns(), 0) * 1e-9, self.period_ns * 1e-9)
-
     def _run(self) -> None:
-        yield_to_servo()
+        # Niceness 0, as the scene thread's: a subscriber's latency is this thread's deadline.
+        yield_to_servo(niceness=0)
         tight_timer()
         try:
+            head, ts = self.reader.ring.head, np.zeros(2, dtype=np.int64)
             while not self._stop.is_set():
-                time.sleep(self.pause_s(self._pump()))
+                batch = self._pump()
+                if len(batch):
+                    due = due_ns(batch[-1], self.period_ns)
+                    await_count(head, self.reader.cursor, due - self.EARLY_NS, due + self.EARLY_NS, ts)
+                else:
+                    time.sleep(self.POLL_S)
         except Exception as e:  # the server stops on it and says why
             self.error = e
 
@@ -154,7 +164,7 @@ class Edge:
     sink that raises stops the heartbeat, so the loop zeroes the force; its error is kept in
     ``errors``. Publishers get their own thread and ring reader instead (``Feeder``)."""
 
-    def __init__(self, ring: Ring, control: np.ndarray, sinks: list[Sink], interval_s: float = 0.002):
+    def __init__(self, ring: Ring, control: np.ndarray, sinks: list[Sink], interval_s: float = 0.005):
         self.reader = ring.reader(start=0)
         self.control = control
         self.sinks = list(sinks)
@@ -175,7 +185,8 @@ class Edge:
         self._thread.join(timeout=30.0)
         self.pump()
 
-    def pump(self) -> int:
+    def pump(self) -> np.ndarray:
+        """Hand what is new to the sinks and feed the watchdog; returns the batch."""
         batch = self.reader.drain()
         if len(batch) and not self.errors:
             for sink in self.sinks:
@@ -183,10 +194,10 @@ class Edge:
                     sink(batch)
                 except Exception as e:  # a dead sink stops the heartbeat: the loop zeroes the force
                     self.errors.append(f"{getattr(sink, '__name__', type(sink).__name__)}: {e!r}")
-                    return len(batch)
+                    return batch
         if not self.errors:
             self.control.i8[CT.edge_heartbeat_ns] = python_monotonic_ns()
-        return len(batch)
+        return batch
 
     def _run(self) -> None:
         yield_to_servo()

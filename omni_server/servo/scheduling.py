@@ -131,9 +131,22 @@ PROCESS_CPUS: frozenset[int] = frozenset(os.sched_getaffinity(0))
 SERVO_CPU: list[int] = []
 
 
+PR_SET_NAME = 15  # <linux/prctl.h>
+
+
+def name_thread() -> None:
+    """Give the calling thread its Python name in /proc (``top -H``, ``ps -L``), cut to the 15
+    bytes Linux keeps."""
+    try:
+        _libc().prctl(PR_SET_NAME, threading.current_thread().name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
 def yield_to_servo(niceness: int = HELPER_NICENESS) -> None:
-    """Set the calling thread's niceness (Linux: niceness is per thread) and, when the servo is
-    pinned, keep the thread off the servo's CPU."""
+    """Name the calling thread, set its niceness (Linux: niceness is per thread) and, when the
+    servo is pinned, keep the thread off the servo's CPU."""
+    name_thread()
     try:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
         if SERVO_CPU:

@@ -90,8 +90,9 @@ class RingReader:
             self.missed += oldest - self.cursor
             self.cursor = oldest
         end = head
-        idx = np.arange(self.cursor, end) % ring.capacity
-        out = ring.records[idx]
+        a, n = self.cursor % ring.capacity, end - self.cursor
+        # A slice, not a gather: a reader woken each tick copies one record, and at once.
+        out = ring.records[a : a + n].copy() if a + n <= ring.capacity else np.concatenate((ring.records[a:], ring.records[: a + n - ring.capacity]))
         # Records the producer lapped while we copied are torn: drop and count them.
         lapped = int(ring.head[0]) - ring.capacity - self.cursor
         if lapped > 0:

@@ -10,6 +10,7 @@ refused unless ``[control] allow_remote``: ``force_feedback`` (put or get), ``cm
 from __future__ import annotations
 
 import json
+import os
 import logging
 import re
 import time
@@ -95,6 +96,7 @@ class ZenohBridge:
         self.server, self.zc = server, zc
         self.key = keys(zc)
         self.flags = wire.FLAG_REPLAY if replay else 0
+        self.state_header = wire.state_header(self.flags)
         self.session = zenoh.open(session_config(zc, listen=True))
         # express: send each message at once rather than batch it (latency). BLOCK: every
         # subscriber that keeps up gets every tick; one that cannot holds up only this bridge's
@@ -134,8 +136,10 @@ class ZenohBridge:
     # -- publishing (on the feeder's thread) ---------------------------------------------------
 
     def __call__(self, batch: np.ndarray) -> None:
-        for name, msgs in (("state", wire.states(batch, self.flags)), ("joint_states", wire.joints(batch, self.flags)),
-                           ("pose", wire.poses(batch, self.flags))):  # fmt: skip
+        for payload in wire.state_payloads(batch, self.state_header):  # the state first: its latency is measured
+            self.pubs["state"].put(payload)
+        os.sched_yield()  # let zenoh's sender, and a subscriber on this CPU, run before the rest
+        for name, msgs in (("joint_states", wire.joints(batch, self.flags)), ("pose", wire.poses(batch, self.flags))):
             pub, raw, size = self.pubs[name], msgs.tobytes(), msgs.dtype.itemsize  # zenoh takes bytes, not views
             for i in range(len(msgs)):
                 pub.put(raw[i * size : (i + 1) * size])
@@ -150,6 +154,8 @@ class ZenohBridge:
         """Publish button and contact changes (found with numpy; they are rare)."""
         for field, last, topic in (("buttons", self._last_buttons, "button"), ("object", self._last_object, "contact")):
             values = batch[field]
+            if last is not None and values.min() == last == values.max():
+                continue  # the common case, without building arrays
             prev = np.concatenate([[values[0] if last is None else last], values[:-1]])
             changed = np.flatnonzero(values != prev)
             if last is None:

@@ -58,6 +58,18 @@ def batch(records: np.ndarray, dtype: np.dtype, magic: bytes, flags: int) -> np.
     return out
 
 
+def state_header(flags: int = 0) -> bytes:
+    """The bytes of a ``state`` message before its record."""
+    return batch(np.zeros(1), STATE, MAGIC_STATE, flags).tobytes()[: STATE.fields["record"][1]]
+
+
+def state_payloads(records: np.ndarray, header: bytes) -> list[bytes]:
+    """One ``state`` message per record, as bytes: the ``header`` (state_header), then the record
+    as it is."""
+    raw, size = np.ascontiguousarray(records, dtype=STATE["record"]).tobytes(), STATE["record"].itemsize
+    return [header + raw[i * size : (i + 1) * size] for i in range(len(records))]
+
+
 def states(records: np.ndarray, flags: int = 0) -> np.ndarray:
     out = batch(records, STATE, MAGIC_STATE, flags)
     out["record"] = records
