@@ -388,7 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))
     be.add_argument("--scheduling", action="store_true", help="servo: also compare CPU pinning and SCHED_FIFO")
-    be.add_argument("--load", action="store_true", help="servo: also run beside two busy processes, and beside a memory- and IO-heavy one")
+    be.add_argument("--load", action="store_true", help="servo, zenoh: also run beside two busy processes, and beside a memory- and IO-heavy one")
     be.add_argument("--driver", choices=drivers.names(), default="sim",
                     help="servo: 'openhaptics' times the real device's own scheduler instead")  # fmt: skip
     be.add_argument("--seconds", type=float, help="soak: how long to run after the warm-up (default 120)")

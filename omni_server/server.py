@@ -166,6 +166,7 @@ class Server:
         c = self.config.servo
         if c.lock_memory and (warning := scheduling.lock_memory()):
             self.warnings.append(warning)
+        self.ring.prefault()
         if c.keep_cpu_busy and c.mode == "sleep" and self.servo_cpu is not None and self.keeper is None:
             self.keeper = scheduling.start_keeper(self.servo_cpu)
         if duration_s is not None:

@@ -63,3 +63,6 @@ def test_bench_servo_prints_both_rates_against_the_bare_loop(cli):
         f = figures[rate]
         assert f["servo"]["ticks"] > 0 and f["bare_loop"]["ticks"] > 0
         assert f["ring_records_dropped"] == 0 and f["scene_refresh_hz"] > 0
+        # The first second is counted apart: the measured ticks are the block's, after it.
+        n, per_block = f["blocks"] * f["rate_hz"], f["block_s"]
+        assert n * per_block <= f["servo"]["ticks"] < n * (per_block + 1.0) and f["startup_missed"] >= 0

@@ -184,3 +184,15 @@ def test_a_real_time_loop_without_a_cpu_of_its_own_spins_briefly_and_a_busy_loop
         assert busy.control.i8[CT.spin_ns] >= busy.period_ns
     finally:
         busy.stop()
+
+
+def test_the_ring_is_resident_before_the_first_tick():
+    def resident_bytes():
+        return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+    from omni_server.servo.shared import Ring
+
+    ring = Ring(1 << 16)
+    before = resident_bytes()
+    ring.prefault()
+    assert resident_bytes() - before >= 0.9 * ring.i8.nbytes

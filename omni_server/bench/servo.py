@@ -123,15 +123,23 @@ class _Blocks:
         return np.concatenate(records), summary
 
 
+#: Each server block runs this much longer, and its first STARTUP_S are reported apart
+#: (``startup_missed``): the other threads are still starting then, and the force is ramping in.
+#: A server starts once and runs for hours; the figures are of the hours.
+STARTUP_S = 1.0
+
+
 def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) -> dict:
     cfg = replace(config, servo=replace(config.servo, rate_hz=rate_hz))
     period = int(round(1e9 / rate_hz))
     spin = spin_ns(cfg.servo, period, Server.pinned_cpu(cfg) is not None)  # the servo's own
-    runner = _Blocks(cfg, scene, block_s)
-    servo_err, bare_err, compute50, compute99, refresh, dropped, switches = [], [], [], [], [], 0, []
+    runner = _Blocks(cfg, scene, block_s + STARTUP_S)
+    servo_err, bare_err, compute50, compute99, refresh, dropped, switches, startup = [], [], [], [], [], 0, [], 0
     for _ in range(blocks):
-        err, summary = runner.run(block_s)
-        servo_err.append(err)
+        err, summary = runner.run(block_s + STARTUP_S)
+        skip = int(STARTUP_S * rate_hz)
+        startup += missed_deadlines(err[:skip], period)
+        servo_err.append(err[skip:])
         switches.append(summary.get("servo_context_switches_per_s", {}).get("involuntary", float("nan")))
         compute50.append(summary["compute_us"]["p50"])
         compute99.append(summary["compute_us"]["p99"])
@@ -144,6 +152,7 @@ def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) 
         "blocks": blocks,
         "block_s": block_s,
         "servo": servo | {"compute_us": {"p50": float(np.median(compute50)), "p99": float(np.median(compute99))}},
+        "startup_missed": startup,
         "bare_loop": floor,
         "excess_missed_share": servo["missed_share"] - floor["missed_share"],
         "p99.9_ratio_to_bare": servo["period_error_us"]["p99.9"] / max(floor["period_error_us"]["p99.9"], 1e-3),

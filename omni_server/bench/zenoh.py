@@ -1,15 +1,17 @@
 """``omni-server bench zenoh``: tick-to-subscriber latency in another process, delivery, and the
 servo's timing with and without publishing, in alternating blocks of one run.
 
-The floor: a plain zenoh publisher in a process of its own, the state's size every period on
-the same key, publisher options as the bridge's, timed by the same subscriber, alternated with
-the server's blocks. ``--load`` repeats both beside the loads of ``bench servo --load``.
+Latency is the subscriber's CLOCK_MONOTONIC when its zenoh callback runs minus the record's tick
+start (both processes read the same clock): it includes the wait for the bridge's feeder.
+
+The floor: a plain zenoh publisher in a process of its own, the state's size every period, with
+the bridge's publisher options, to a subscriber that runs the same code as the server's, in
+blocks alternated with the server's. ``--load`` repeats the comparison beside the loads of
+``bench servo --load``.
 
 Each publishing block also swaps the scene half-way through (a client's cmd/scene) and counts
-the deadlines missed within 500 ticks of it. Latency is the subscriber's CLOCK_MONOTONIC when its zenoh callback runs minus the record's tick
-start (both processes read the same clock), so it includes the edge thread's draining interval.
+the deadlines missed within 500 ticks of it.
 """
-
 from __future__ import annotations
 
 import os

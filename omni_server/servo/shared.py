@@ -70,6 +70,11 @@ class Ring:
         self.head = np.zeros(1, dtype=np.int64)
         self.arrays = RingArrays(self.f8, self.i8, self.head)
 
+    def prefault(self) -> None:
+        """Touch every page now, so the loop's first lap of the ring takes no page faults: with
+        transparent huge pages one fault zeroes 2 MB, longer than a period."""
+        self._raw.fill(0)
+
     def reader(self, start: int | None = None) -> RingReader:
         """A consumer starting at record ``start`` (default: the next one written)."""
         return RingReader(self, int(self.head[0]) if start is None else start)
