@@ -1,6 +1,8 @@
 import os
 import subprocess
 import sys
+import threading
+import warnings
 from pathlib import Path
 
 import pytest
@@ -19,6 +21,24 @@ def run_cli(*args, timeout=120, env=None, **kw) -> subprocess.CompletedProcess:
     """Run ``omni-server`` as a subprocess."""
     env = {**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"}
     return subprocess.run(cli_command(*args), capture_output=True, text=True, timeout=timeout, env=env, **kw)
+
+
+@pytest.fixture(autouse=True)
+def main_thread_placement_restored(request):
+    """Every test starts with the test process's CPUs and niceness on its thread: a server keeps
+    its caller off the servo's CPU while it runs, and a subprocess (the CLI under test) inherits
+    its parent thread's placement. A test that leaves it changed is named in a warning."""
+    tid = threading.get_native_id()
+    cpus, nice = os.sched_getaffinity(0), os.getpriority(os.PRIO_PROCESS, tid)
+    yield
+    if (os.sched_getaffinity(0), os.getpriority(os.PRIO_PROCESS, tid)) != (cpus, nice):
+        warnings.warn(f"{request.node.nodeid} left its thread on CPUs {sorted(os.sched_getaffinity(0))}, "
+                      f"niceness {os.getpriority(os.PRIO_PROCESS, tid)}")  # fmt: skip
+        os.sched_setaffinity(0, cpus)
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except PermissionError:
+            pass  # lowering niceness takes CAP_SYS_NICE
 
 
 @pytest.fixture
