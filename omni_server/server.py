@@ -171,11 +171,12 @@ class Server:
             self.keeper = scheduling.start_keeper(self.servo_cpu)
         if duration_s is not None:
             self.control.i8[L.CT.max_ticks] = int(round(duration_s * 1e9 / self.period_ns))
-        self.compile()
-        self.driver.open()
-        self._opened = True
-        part = "device"
-        try:
+        part = "servo loop"
+        try:  # from here on a failure undoes all of the above too: the keeper, the CPUs, the locks
+            self.compile()
+            part = "device"
+            self.driver.open()
+            self._opened = True
             self._device_limits()
             # The first cover is centred on the tip as the device reports it once open.
             self.start_tip = kin.forward(self.driver.initial_q(), self.arm)  # (3,) m, kept in recordings

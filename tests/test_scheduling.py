@@ -196,3 +196,19 @@ def test_the_ring_is_resident_before_the_first_tick():
     before = resident_bytes()
     ring.prefault()
     assert resident_bytes() - before >= 0.9 * ring.i8.nbytes
+
+
+def test_a_device_that_will_not_open_leaves_no_keeper_and_the_caller_where_it_was():
+    from omni_server.errors import DriverError
+
+    cpus = os.sched_getaffinity(0)
+    server = Server(load_config(None, ["zenoh.enabled=false"]))
+
+    def refuse():
+        raise DriverError("sim", "not calibrated")
+
+    server.driver.open = refuse
+    with pytest.raises(DriverError):
+        server.start(duration_s=1.0)
+    assert server.keeper is None and os.sched_getaffinity(0) == cpus and scheduling.SERVO_CPU == []
+    assert int(open("/proc/self/status").read().split("VmLck:")[1].split()[0]) == 0  # unlocked again
