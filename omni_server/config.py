@@ -121,6 +121,11 @@ class ServoConfig:
         is throttled by the kernel (sched_rt_runtime_us) for 50 ms each second."""
         return self.sched_fifo and self.mode == "sleep"
 
+    @property
+    def keeper(self) -> bool:
+        """A keeper process spins on the servo's CPU while the loop sleeps (when it has one)."""
+        return self.keep_cpu_busy and self.mode == "sleep"
+
 
 @dataclass(frozen=True)
 class DriverConfig:

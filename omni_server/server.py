@@ -167,7 +167,7 @@ class Server:
         if c.lock_memory and (warning := scheduling.lock_memory()):
             self.warnings.append(warning)
         self.ring.prefault()
-        if c.keep_cpu_busy and c.mode == "sleep" and self.servo_cpu is not None and self.keeper is None:
+        if c.keeper and self.servo_cpu is not None and self.keeper is None:
             self.keeper = scheduling.start_keeper(self.servo_cpu)
         if duration_s is not None:
             self.control.i8[L.CT.max_ticks] = int(round(duration_s * 1e9 / self.period_ns))

@@ -60,7 +60,7 @@ def _bare_block(config: Config, period: int, ticks: int, spin: int) -> np.ndarra
         bare_loop(period, ticks, spin, errors)
 
     c = config.servo
-    keeper = scheduling.start_keeper(cpu) if c.keep_cpu_busy and c.mode == "sleep" and cpu is not None else None  # as the server's
+    keeper = scheduling.start_keeper(cpu) if c.keeper and cpu is not None else None  # as the server's
     try:
         t = threading.Thread(target=body)
         t.start()

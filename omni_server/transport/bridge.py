@@ -10,8 +10,8 @@ refused unless ``[control] allow_remote``: ``force_feedback`` (put or get), ``cm
 from __future__ import annotations
 
 import json
-import os
 import logging
+import os
 import re
 import time
 
