@@ -111,7 +111,7 @@ class ServoConfig:
     sched_fifo: bool = setting(True, doc="run the loop thread SCHED_FIFO where permitted (else one warning: README, 'Real-time scheduling')")
     priority: int = setting(80, ge=1, le=99, doc="the loop thread's SCHED_FIFO priority")
     lock_memory: bool = setting(True, doc="lock the process's pages in RAM as they are touched (mlockall)")
-    keep_cpu_busy: bool = setting(True, doc="sleep mode: a SCHED_IDLE process spins on the servo's CPU so it never idles")
+    keep_cpu_busy: bool = setting(True, doc="sleep mode: a lowest-priority process spins on the servo's CPU so it never idles")
     pin: bool = setting(True, doc="pin the loop thread to one CPU and keep the other threads off it")
     cpu: int = setting(-1, ge=-1, le=1023, doc="the CPU to pin to; -1: the last one available")
 

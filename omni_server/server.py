@@ -94,6 +94,7 @@ class Server:
         self._started: list = []  # the attachments started so far, to close on the way out
         self._opened = False  # the driver is open: close it on the way out
         self.policy_applied = threading.Event()  # the servo thread is pinned and scheduled
+        self.realtime = False  # the servo thread runs SCHED_FIFO
         self.servo_tid: int | None = None
         self.keeper = None  # the process that keeps the servo's CPU from idling (servo.keep_cpu_busy)
         self.servo_switches: dict[str, float] = {}  # the servo thread's context switches per second
@@ -129,8 +130,10 @@ class Server:
             scheduling.name_thread()
             if self.servo_cpu is not None and (warning := scheduling.pin_thread(self.servo_cpu)):
                 self.warnings.append(warning)
-            if c.realtime and (warning := scheduling.make_realtime(c.priority)):
-                self.warnings.append(warning)
+            if c.realtime:
+                warning = scheduling.make_realtime(c.priority)
+                self.realtime = warning is None
+                self.warnings += [warning] if warning else []
             scheduling.tight_timer()
             self.policy_applied.set()
             args = self._args()
@@ -167,8 +170,6 @@ class Server:
         if c.lock_memory and (warning := scheduling.lock_memory()):
             self.warnings.append(warning)
         self.ring.prefault()
-        if c.keeper and self.servo_cpu is not None and self.keeper is None:
-            self.keeper = scheduling.start_keeper(self.servo_cpu)
         if duration_s is not None:
             self.control.i8[L.CT.max_ticks] = int(round(duration_s * 1e9 / self.period_ns))
         part = "servo loop"
@@ -185,13 +186,15 @@ class Server:
             self.feed.start()
             part = "edge thread"
             self.edge.start()
-            part = "servo loop"
-            self._thread.start()
-            for a in self.attachments:
+            for a in self.attachments:  # before the first tick, so a publisher's first message is not late
                 part = component(a)
                 a.start()
                 self._started.append(a)
+            part = "servo loop"
+            self._thread.start()
             self.policy_applied.wait(10.0)
+            if c.keeper and self.servo_cpu is not None and self.keeper is None:  # its policy follows the servo's
+                self.keeper = scheduling.start_keeper(self.servo_cpu, beside_fifo=self.realtime)
             # Every other thread, those made before the server (zenoh's, numba's) too.
             scheduling.clear_cpu(self.servo_cpu, keep=self.servo_tid, reset_policy=not self.driver.owns_clock)
         except BaseException as e:

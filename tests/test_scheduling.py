@@ -123,16 +123,32 @@ def alive(pid: int) -> bool:
         return False
 
 
+def keeper_policy(pid: int) -> tuple[int, int]:
+    """The keeper's (policy, niceness), once it has set them (it does so as it starts)."""
+    deadline = time.monotonic() + 30
+    while (policy := os.sched_getscheduler(pid)) == os.SCHED_OTHER and os.getpriority(os.PRIO_PROCESS, pid) == 0:
+        assert time.monotonic() < deadline, "the keeper never set its priority"
+        time.sleep(0.01)
+    return policy, os.getpriority(os.PRIO_PROCESS, pid)
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the servo is pinned only with two CPUs or more")
-def test_the_keeper_idles_on_the_servos_cpu_and_dies_with_the_server():
-    server = running(Server(load_config(None, ["zenoh.enabled=false"])))
+@pytest.mark.parametrize("fifo", ["true", "false"])
+def test_the_keeper_idles_on_the_servos_cpu_and_dies_with_the_server(fifo):
+    server = running(Server(load_config(None, ["zenoh.enabled=false", f"servo.sched_fifo={fifo}"])))
     try:
         keeper = server.keeper.pid
         assert os.sched_getaffinity(keeper) == {server.servo_cpu}
-        assert os.sched_getscheduler(keeper) == os.SCHED_IDLE
+        assert server.realtime == (fifo == "true" and fifo_permitted())
+        if server.realtime:  # so the kernel does not see an idle CPU there to put others' woken threads on
+            assert keeper_policy(keeper) == (os.SCHED_OTHER, 19)
+        else:  # which the SCHED_OTHER servo preempts at once
+            assert keeper_policy(keeper)[0] == os.SCHED_IDLE
     finally:
         server.stop()
     assert not alive(keeper)
+    if fifo == "false":
+        return
     # A server killed outright takes its keeper with it.
     proc = subprocess.Popen(cli_command("run", "--duration", "60", "--set", "zenoh.enabled=false"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip

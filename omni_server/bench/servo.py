@@ -51,19 +51,23 @@ def _bare_block(config: Config, period: int, ticks: int, spin: int) -> np.ndarra
     errors = np.empty(ticks, dtype=np.int64)
     cpu = Server.pinned_cpu(config)
 
+    c, placed, go, realtime = config.servo, threading.Event(), threading.Event(), []
+
     def body():
         if cpu is not None:
             scheduling.pin_thread(cpu)
-        if config.servo.realtime:
-            scheduling.make_realtime(config.servo.priority)
+        realtime.append(c.realtime and scheduling.make_realtime(c.priority) is None)
         scheduling.tight_timer()
+        placed.set()
+        go.wait()
         bare_loop(period, ticks, spin, errors)
 
-    c = config.servo
-    keeper = scheduling.start_keeper(cpu) if c.keeper and cpu is not None else None  # as the server's
+    t = threading.Thread(target=body)
+    t.start()
+    placed.wait()
+    keeper = scheduling.start_keeper(cpu, beside_fifo=realtime[0]) if c.keeper and cpu is not None else None  # as the server's
     try:
-        t = threading.Thread(target=body)
-        t.start()
+        go.set()
         t.join()
     finally:
         if keeper is not None:

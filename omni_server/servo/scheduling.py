@@ -9,11 +9,15 @@ The servo thread:
   kernel (sched_rt_runtime_us) for 50 ms every second;
 - sleeps with 1 us timer slack instead of Linux's default 50 us.
 
-While the servo sleeps, a keeper process (``start_keeper``) spins on its CPU at SCHED_IDLE, the
-lowest priority there is: the CPU never idles, so the servo's wake-up does not wait for it to
-leave a power-saving state (here that halved the idle p99.9 from 0.7-2.8 ms), and anything
-that wants the CPU takes it from the keeper at once. It is a process, not a thread, so no thread
-of the server but the servo's runs there; it dies with the server.
+While the servo sleeps, a keeper process (``start_keeper``) spins on its CPU at the lowest
+priority: the CPU never idles, so the servo's wake-up does not wait for it to leave a
+power-saving state (here that halved the idle p99.9 from 0.7-2.8 ms). Beside a SCHED_FIFO servo
+the keeper runs SCHED_OTHER at nice 19: the servo preempts it at once whatever its policy, and a
+CPU running it does not look idle to the kernel, so it does not place other processes' woken
+threads (a subscriber's) there, to wait behind the servo's next tick (SCHED_IDLE did: a local
+subscriber's p99 was 1.2 ms, against 0.7 ms). Beside a SCHED_OTHER servo it runs SCHED_IDLE,
+which any waking SCHED_OTHER thread preempts at once. It is a process, not a thread, so no
+thread of the server but the servo's runs there; it dies with the server.
 
 The process locks its memory (``mlockall``, pages locked as they are first touched), so no tick
 waits for a page to come back from swap. Where real-time scheduling is not permitted the servo
@@ -164,11 +168,14 @@ def current_tid() -> int:
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
-#: The keeper: pinned to the servo's CPU, SCHED_IDLE, spinning.
+#: The keeper: pinned to the servo's CPU (argv[1]), SCHED_IDLE or nice 19 (argv[2]), spinning.
 KEEPER = """
 import os, sys
 os.sched_setaffinity(0, {int(sys.argv[1])})
-os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+if sys.argv[2] == "idle":
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+else:
+    os.nice(19)
 while True:
     pass
 """
@@ -178,8 +185,9 @@ def _die_with_parent() -> None:
     _libc().prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
 
 
-def start_keeper(cpu: int) -> subprocess.Popen:
-    """The keeper process on ``cpu``; it is killed when the thread that started it ends, so start
-    it from the thread that lives as long as the server (the main thread)."""
-    return subprocess.Popen([sys.executable, "-c", KEEPER, str(cpu)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+def start_keeper(cpu: int, beside_fifo: bool) -> subprocess.Popen:
+    """The keeper process on ``cpu``, for a servo that runs SCHED_FIFO (``beside_fifo``) or not; it
+    is killed when the thread that started it ends, so start it from the thread that lives as long
+    as the server (the main thread)."""
+    return subprocess.Popen([sys.executable, "-c", KEEPER, str(cpu), "nice" if beside_fifo else "idle"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)  # fmt: skip
