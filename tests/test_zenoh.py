@@ -262,3 +262,31 @@ def test_state_payloads_are_the_state_messages_byte_for_byte():
     records["tick"], records["force"][:, 1] = np.arange(5), np.linspace(-1, 1, 5)
     for flags in (0, wire.FLAG_REPLAY):
         assert wire.state_payloads(records, wire.state_header(flags)) == [m.tobytes() for m in wire.states(records, flags)]
+
+
+def test_the_stats_topic_sums_up_the_ticks_it_saw_since_it_last_spoke():
+    # Fed the records in batches of 1-3, as the feeder hands them over; checked against the rows.
+    rng = np.random.default_rng(5)
+    rows = np.zeros(200, dtype=TICK_DTYPE)
+    rows["t_ns"] = np.arange(200) * 1_000_000 + rng.integers(0, 50_000, 200)
+    rows["period_error_ns"] = rng.integers(-40_000, 40_000, 200)
+    rows["period_error_ns"][[17, 90]] = 3_000_000  # two overruns of a 1 ms period
+    rows["force"] = rng.normal(0.0, 1.0, (200, 3))
+    rows["flags"][120] = faults.GEOMETRY_STALE
+    sent = []
+    bridge = ZenohBridge.__new__(ZenohBridge)  # the publishing side alone: no session needed for this
+    bridge.pubs = {"stats": type("Pub", (), {"put": staticmethod(sent.append)})}
+    bridge.server = type("Host", (), {"period_ns": 1_000_000, "dropped_records": 7})
+    bridge.feeder, bridge.rejected, bridge.flags, bridge._window = None, 2, 0, []
+    cuts = np.cumsum(rng.integers(1, 4, 200))
+    for batch in np.split(rows, cuts[cuts < 200]):
+        bridge._window.append((batch["t_ns"], batch["period_error_ns"], batch["flags"], batch["force"]))
+    bridge._stats()
+    stats = json.loads(sent[0])
+    span_s = (rows["t_ns"][-1] - rows["t_ns"][0]) * 1e-9
+    assert stats["rate_hz"] == pytest.approx(199 / span_s)
+    assert stats["jitter_p99_us"] == pytest.approx(np.percentile(np.abs(rows["period_error_ns"]), 99) / 1e3)
+    assert stats["overruns"] == 2 and stats["dropped"] == 7 and stats["rejected_commands"] == 2
+    assert stats["faults"] == ["geometry_stale"]
+    assert stats["max_force_n"] == pytest.approx(max(np.linalg.norm(f) for f in rows["force"]))
+    assert bridge._window == []

@@ -144,7 +144,7 @@ class ZenohBridge:
             for i in range(len(msgs)):
                 pub.put(raw[i * size : (i + 1) * size])
         self._changes(batch)
-        self._window.append(batch[["t_ns", "period_error_ns", "flags", "force"]])
+        self._window.append((batch["t_ns"], batch["period_error_ns"], batch["flags"], batch["force"]))  # views: cheap now
         now = time.monotonic()
         if now >= self._next_stats:
             self._next_stats = now + 1.0 / self.zc.stats_hz
@@ -176,20 +176,22 @@ class ZenohBridge:
         return objects[obj].name if 0 <= obj < len(objects) else None
 
     def _stats(self) -> None:
-        w = np.concatenate(self._window) if self._window else None
+        # Plain columns, joined once here: joining the window's structured rows took 0.5 ms, in
+        # the feeder's time between two ticks, ten times a second.
+        t_ns, errors, flags, force = (np.concatenate(column) for column in zip(*self._window)) if self._window else [()] * 4
         self._window = []
-        if w is None or len(w) < 2:
+        if len(t_ns) < 2:
             return
         period = self.server.period_ns
-        span = (int(w["t_ns"][-1]) - int(w["t_ns"][0])) * 1e-9
+        span = (int(t_ns[-1]) - int(t_ns[0])) * 1e-9
         self.pubs["stats"].put(wire.to_json({
-            "rate_hz": (len(w) - 1) / span if span > 0 else 0.0,
-            "jitter_p99_us": float(np.percentile(np.abs(w["period_error_ns"]), 99)) / 1e3,
-            "overruns": int(np.count_nonzero(w["period_error_ns"] > period)),
+            "rate_hz": (len(t_ns) - 1) / span if span > 0 else 0.0,
+            "jitter_p99_us": float(np.percentile(np.abs(errors), 99)) / 1e3,
+            "overruns": int(np.count_nonzero(errors > period)),
             "dropped": int(self.server.dropped_records),
             "transport_dropped": int(self.feeder.missed) if self.feeder else 0,
-            "faults": faults.describe(int(np.bitwise_or.reduce(w["flags"]))),
-            "max_force_n": float(np.linalg.norm(w["force"], axis=1).max()),
+            "faults": faults.describe(int(np.bitwise_or.reduce(flags))),
+            "max_force_n": float(np.sqrt(np.einsum("ij,ij->i", force, force).max())),
             "rejected_commands": self.rejected,
             "replay": bool(self.flags),
         }))  # fmt: skip
