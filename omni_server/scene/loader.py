@@ -106,6 +106,13 @@ def load_scene(path: str | Path, device: DeviceConfig | None = None, limits: Sce
     return load_scene_text(text, str(path), path.parent, device, limits=limits)
 
 
+#: The loader process's niceness: it yields the helper CPU to the edge's publisher and its
+#: subscribers while it works (at 0 it raised the state's p50 latency to 1.3 ms for the 2 s of a
+#: swap), and still gets a quarter of a CPU from a busy process of niceness 0.
+LOADER_NICENESS = 5
+APART = "import os; os.nice({niceness}); from omni_server.scene.apart import main; main()"
+
+
 def load_scene_apart(text: str, source: str, base_dir: Path, device: DeviceConfig, **options) -> Scene:
     """``load_scene_text`` in a process of its own (``scene/apart.py``), for a server that must not
     stall while it loads: reading and checking meshes and building the tree hold the GIL for long
@@ -114,7 +121,7 @@ def load_scene_apart(text: str, source: str, base_dir: Path, device: DeviceConfi
     large meshes are boxes). What can be checked without a mesh is checked here first."""
     read_scene_text(text, source, device, allow_unsafe=options.get("allow_unsafe", True), limits=options.get("limits", SceneLimits()))
     args = pickle.dumps((text, source, base_dir, device, options), protocol=pickle.HIGHEST_PROTOCOL)
-    child = subprocess.run([sys.executable, "-m", "omni_server.scene.apart"], input=args, capture_output=True, timeout=600)
+    child = subprocess.run([sys.executable, "-c", APART.format(niceness=LOADER_NICENESS)], input=args, capture_output=True, timeout=600)
     if child.returncode != 0 or not child.stdout:
         last = (child.stderr.decode(errors="replace").strip().splitlines() or ["no output"])[-1]
         raise SceneError(source, None, None, f"the scene loader failed: {last}")
