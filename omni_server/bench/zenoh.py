@@ -9,6 +9,13 @@ the bridge's publisher options, to a subscriber that runs the same code as the s
 blocks alternated with the server's. ``--load`` repeats the comparison beside the loads of
 ``bench servo --load``.
 
+The subscriber runs off the servo's CPU, as every process on a machine set up for the server
+does (README, 'Real-time scheduling'): a thread the kernel puts on that CPU waits behind the
+servo's spin. The same comparison with a subscriber free to run anywhere is reported apart
+(``roaming``). Latency is taken after each block's first second (``STARTUP_S``; the server's
+threads are starting then, the floor's is not), and, for the comparison with the floor, outside
+the 2 s after the scene swap below (the floor swaps nothing); both are reported apart.
+
 Each publishing block also swaps the scene half-way through (a client's cmd/scene) and counts
 the deadlines missed within 500 ticks of it.
 """
@@ -29,6 +36,7 @@ import numpy as np
 from ..client import Client
 from ..config import Config
 from ..server import REPO, Server
+from ..servo import scheduling
 from ..servo.clock import missed_deadlines
 from ..servo.loop import CT
 from ..transport import wire
@@ -37,7 +45,8 @@ from .servo import LOADS, load, timing
 
 SUBSCRIBER = textwrap.dedent(
     """
-    import struct, sys, time, numpy as np, zenoh
+    import os, struct, sys, time, numpy as np, zenoh
+    os.sched_setaffinity(0, {int(c) for c in sys.argv[3].split(",")})  # before zenoh makes its threads
     from omni_server.config import ZenohConfig
     from omni_server.transport.bridge import keys, session_config
     zc = ZenohConfig(connect=(sys.argv[1],), listen=())
@@ -83,21 +92,32 @@ FLOOR = textwrap.dedent(
 )
 
 
-def _subscriber(endpoint: str, out: Path) -> subprocess.Popen:
-    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(out)], stdout=subprocess.PIPE, text=True)
+STARTUP_S = 1.0
+SWAP_WINDOW_S = 2.0
+
+
+def subscriber_cpus(config: Config, roaming: bool) -> set[int]:
+    """The CPUs the subscriber may run on: all of them, or all but the servo's."""
+    return set(scheduling.PROCESS_CPUS) - ({Server.pinned_cpu(config)} if not roaming else set())
+
+
+def _subscriber(endpoint: str, out: Path, cpus: set[int]) -> subprocess.Popen:
+    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(out), ",".join(map(str, sorted(cpus)))], stdout=subprocess.PIPE,
+                           text=True)  # fmt: skip
     sub.stdout.readline()
     return sub
 
 
-def _floor_block(config: Config, seconds: float, out: Path) -> np.ndarray:
-    """The plain publisher for ``seconds``; returns its latencies (ns) as the subscriber saw them."""
+def _floor_block(config: Config, seconds: float, out: Path, roaming: bool = False) -> np.ndarray:
+    """The plain publisher for ``seconds``; returns its latencies (ns) as the subscriber saw them,
+    after the first STARTUP_S."""
     endpoint = f"tcp/127.0.0.1:{_port()}"
     period = int(round(1e9 / config.servo.rate_hz))
     pub = subprocess.Popen([sys.executable, "-c", FLOOR, endpoint, str(wire.STATE.itemsize), str(period), str(seconds)], stdin=subprocess.PIPE,
                            stdout=subprocess.PIPE, text=True)  # fmt: skip
     try:
         pub.stdout.readline()
-        sub = _subscriber(endpoint, out)
+        sub = _subscriber(endpoint, out, subscriber_cpus(config, roaming))
         time.sleep(1.0)  # as for the server: let the subscription reach the publisher
         pub.stdin.write("go\n")
         pub.stdin.flush()
@@ -105,7 +125,8 @@ def _floor_block(config: Config, seconds: float, out: Path) -> np.ndarray:
         sub.wait(timeout=60)
     finally:
         pub.kill()
-    return np.load(out)["latency_ns"]
+    got = np.load(out)
+    return got["latency_ns"][got["ticks"] >= STARTUP_S * config.servo.rate_hz]
 
 
 def _port() -> int:
@@ -114,9 +135,10 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _block(config: Config, seconds: float, publish: bool, out: Path) -> tuple[np.ndarray, dict | None]:
+def _block(config: Config, seconds: float, publish: bool, out: Path, roaming: bool = False) -> tuple[np.ndarray, dict | None]:
     """One run of ``seconds``; when publishing, a subscriber process times the ticks and, half-way,
-    a client swaps the scene. Returns (period errors ns, delivery figures)."""
+    a client swaps the scene. Returns (period errors ns, delivery figures: the latencies of the
+    first STARTUP_S, of the SWAP_WINDOW_S after the swap, and of the rest)."""
     port = _port()
     endpoint = f"tcp/127.0.0.1:{port}"
     cfg = replace(config, zenoh=replace(config.zenoh, listen=(endpoint,)), control=replace(config.control, allow_remote=True))
@@ -125,7 +147,7 @@ def _block(config: Config, seconds: float, publish: bool, out: Path) -> tuple[np
     sub = None
     if publish:
         server.attach(ZenohBridge(server, cfg.zenoh))
-        sub = _subscriber(endpoint, out)
+        sub = _subscriber(endpoint, out, subscriber_cpus(config, roaming))
         time.sleep(1.0)  # let the subscription reach the server
     server.start(duration_s=seconds)
     swap_tick = None
@@ -142,7 +164,10 @@ def _block(config: Config, seconds: float, publish: bool, out: Path) -> tuple[np
         sub.wait(timeout=60)
         got = np.load(out)
         near_swap = np.abs(tick - swap_tick) <= 500
-        delivered = {"ticks": summary["ticks"], "received": int(len(got["ticks"])), "latency_ns": got["latency_ns"],
+        rate, lat, t = config.servo.rate_hz, got["latency_ns"], got["ticks"]
+        starting, swapping = t < STARTUP_S * rate, (t >= swap_tick) & (t < swap_tick + SWAP_WINDOW_S * rate)
+        delivered = {"ticks": summary["ticks"], "received": int(len(t)), "latency_ns": lat[~starting & ~swapping],
+                     "startup_latency_ns": lat[starting], "swap_latency_ns": lat[swapping],
                      "swap_window_missed": missed_deadlines(err[near_swap], server.period_ns)}  # fmt: skip
     return err, delivered
 
@@ -152,49 +177,61 @@ def percentiles_us(latency_ns: np.ndarray) -> dict:
     return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
 
 
+def _pair(config: Config, seconds: float, tmp: Path, roaming: bool, acc: dict) -> np.ndarray:
+    """One server block and one floor block, added to ``acc``; returns the server's period errors."""
+    n = len(acc.setdefault("latency_ns", []))
+    err, d = _block(config, seconds, True, tmp / f"served{n}.npz", roaming)
+    for key in ("latency_ns", "startup_latency_ns", "swap_latency_ns"):
+        acc.setdefault(key, []).append(d[key])
+    acc.setdefault("swap_window_missed", []).append(d["swap_window_missed"])
+    acc["sent"], acc["received"] = acc.get("sent", 0) + d["ticks"], acc.get("received", 0) + d["received"]
+    acc.setdefault("floor", []).append(_floor_block(config, seconds, tmp / f"floor{n}.npz", roaming))
+    return err
+
+
+def _against_floor(acc: dict) -> dict:
+    ours, plain = (percentiles_us(np.concatenate(acc[key])) for key in ("latency_ns", "floor"))
+    # Block by block too: one stall of the shared machine's in a block moves its p99 a long way.
+    pairs = [(percentiles_us(a), percentiles_us(b)) for a, b in zip(acc["latency_ns"], acc["floor"])]
+    ratios = {q: [round(o[q] / f[q], 3) for o, f in pairs] for q in ("p50", "p99")}
+    return {"latency_us": ours, "floor_latency_us": plain, "p50_ratio_to_floor": ours["p50"] / plain["p50"],
+            "p99_ratio_to_floor": ours["p99"] / plain["p99"], "block_ratios_to_floor": ratios,
+            "median_block_p99_ratio_to_floor": float(np.median(ratios["p99"])),
+            "delivered_share": acc["received"] / acc["sent"], "ticks_sent": acc["sent"],
+            "startup_latency_us": percentiles_us(np.concatenate(acc["startup_latency_ns"])),
+            "swap_latency_us": percentiles_us(np.concatenate(acc["swap_latency_ns"])),
+            "swap_window_missed": acc["swap_window_missed"]}  # fmt: skip
+
+
 def latency_against_floor(config: Config, blocks: int, seconds: float, tmp: Path) -> dict:
     """The server's state latency and the plain publisher's, alternated block by block."""
-    served, floor, sent, received = [], [], 0, 0
-    for b in range(blocks):
-        d = _block(config, seconds, True, tmp / f"served{b}.npz")[1]
-        served.append(d["latency_ns"])
-        sent, received = sent + d["ticks"], received + d["received"]
-        floor.append(_floor_block(config, seconds, tmp / f"floor{b}.npz"))
-    ours, plain = percentiles_us(np.concatenate(served)), percentiles_us(np.concatenate(floor))
-    return {"latency_us": ours, "floor_latency_us": plain, "delivered_share": received / sent,
-            "p50_ratio_to_floor": ours["p50"] / plain["p50"], "p99_ratio_to_floor": ours["p99"] / plain["p99"]}  # fmt: skip
+    acc = {}
+    for _ in range(blocks):
+        _pair(config, seconds, tmp, False, acc)
+    return _against_floor(acc)
 
 
 def run(config: Config, args) -> dict:
     quick = os.environ.get("OMNI_BENCH_QUICK") == "1"
-    blocks, seconds = (1, 2.0) if quick else (3, 10.0)
+    blocks, seconds = (1, 2.5) if quick else (3, 10.0)
     period = int(round(1e9 / config.servo.rate_hz))
-    with_pub, without, latency, floor, sent, received, swap_missed = [], [], [], [], 0, 0, []
+    kept_off, roaming, with_pub, without = {}, {}, [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for b in range(blocks):
-            err, d = _block(config, seconds, True, Path(tmp) / f"sub{b}.npz")
-            with_pub.append(err)
-            latency.append(d["latency_ns"])
-            sent, received = sent + d["ticks"], received + d["received"]
-            swap_missed.append(d["swap_window_missed"])
-            floor.append(_floor_block(config, seconds, Path(tmp) / f"floor{b}.npz"))
+        for _ in range(blocks):
+            with_pub.append(_pair(config, seconds, Path(tmp), False, kept_off))
+            _pair(config, seconds, Path(tmp), True, roaming)
             without.append(_block(config, seconds, False, Path(tmp) / "none.npz")[0])
-        ours, plain = percentiles_us(np.concatenate(latency)), percentiles_us(np.concatenate(floor))
-        result = {
-            "latency_us": ours,
-            "floor_latency_us": plain,
-            "p50_ratio_to_floor": ours["p50"] / plain["p50"],
-            "p99_ratio_to_floor": ours["p99"] / plain["p99"],
-            "delivered_share": received / sent,
-            "ticks_sent": sent,
+        swaps = kept_off["swap_window_missed"] + roaming["swap_window_missed"]
+        result = _against_floor(kept_off) | {
+            "roaming": _against_floor(roaming),
             "servo_with_publishing": timing(np.concatenate(with_pub), period),
             "servo_without_publishing": timing(np.concatenate(without), period),
-            "scene_swaps": {"count": len(swap_missed), "missed_deadlines_within_500_ticks": swap_missed},
+            "scene_swaps": {"count": len(swaps), "missed_deadlines_within_500_ticks": swaps},
             "targets": {"p50_ratio_to_floor_max": 1.5, "p99_ratio_to_floor_max (idle)": 2.0, "delivered_share": 1.0},
-        }
+        }  # fmt: skip
         if getattr(args, "load", False):
             result["loaded"] = {}
             for name in LOADS:
                 with load(name):
-                    result["loaded"][name] = latency_against_floor(config, 1 if quick else 2, 2.0 if quick else 7.5, Path(tmp))
+                    result["loaded"][name] = latency_against_floor(config, 1 if quick else 2, 2.5 if quick else 7.5, Path(tmp))
     return result
