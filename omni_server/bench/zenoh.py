@@ -4,9 +4,9 @@ servo's timing with and without publishing, in alternating blocks of one run.
 Latency is the subscriber's CLOCK_MONOTONIC when its zenoh callback runs minus the record's tick
 start (both processes read the same clock): it includes the wait for the bridge's feeder.
 
-The floor: a plain zenoh publisher in a process of its own, the state's size every period, with
-the bridge's publisher options, to a subscriber that runs the same code as the server's, in
-blocks alternated with the server's. ``--load`` repeats the comparison beside the loads of
+The floor: a plain zenoh publisher in a process of its own, on the CPUs the server's edge has
+(all but the servo's), the state's size every period, with the bridge's publisher options, to a
+subscriber that runs the same code as the server's, in blocks alternated with the server's. ``--load`` repeats the comparison beside the loads of
 ``bench servo --load``.
 
 The subscriber runs off the servo's CPU, as every process on a machine set up for the server
@@ -71,7 +71,8 @@ SUBSCRIBER = textwrap.dedent(
 
 FLOOR = textwrap.dedent(
     """
-    import struct, sys, time, zenoh
+    import os, struct, sys, time, zenoh
+    os.sched_setaffinity(0, {int(c) for c in sys.argv[5].split(",")})  # the edge's CPUs
     from omni_server.config import ZenohConfig
     from omni_server.transport.bridge import keys, session_config
     zc = ZenohConfig(listen=(sys.argv[1],), connect=())
@@ -97,7 +98,7 @@ SWAP_WINDOW_S = 2.0
 
 
 def subscriber_cpus(config: Config, roaming: bool) -> set[int]:
-    """The CPUs the subscriber may run on: all of them, or all but the servo's."""
+    """The CPUs a subscriber (or the floor's publisher) may run on: all of them, or all but the servo's."""
     return set(scheduling.PROCESS_CPUS) - ({Server.pinned_cpu(config)} if not roaming else set())
 
 
@@ -113,8 +114,9 @@ def _floor_block(config: Config, seconds: float, out: Path, roaming: bool = Fals
     after the first STARTUP_S."""
     endpoint = f"tcp/127.0.0.1:{_port()}"
     period = int(round(1e9 / config.servo.rate_hz))
-    pub = subprocess.Popen([sys.executable, "-c", FLOOR, endpoint, str(wire.STATE.itemsize), str(period), str(seconds)], stdin=subprocess.PIPE,
-                           stdout=subprocess.PIPE, text=True)  # fmt: skip
+    edge_cpus = ",".join(map(str, sorted(subscriber_cpus(config, roaming=False))))
+    pub = subprocess.Popen([sys.executable, "-c", FLOOR, endpoint, str(wire.STATE.itemsize), str(period), str(seconds), edge_cpus],
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
     try:
         pub.stdout.readline()
         sub = _subscriber(endpoint, out, subscriber_cpus(config, roaming))
