@@ -130,10 +130,10 @@ class Server:
             scheduling.name_thread()
             if self.servo_cpu is not None and (warning := scheduling.pin_thread(self.servo_cpu)):
                 self.warnings.append(warning)
-            if c.realtime:
-                warning = scheduling.make_realtime(c.priority)
-                self.realtime = warning is None
-                self.warnings += [warning] if warning else []
+            warning = scheduling.make_realtime(c.priority) if c.realtime else None
+            self.realtime = c.realtime and warning is None
+            if warning:
+                self.warnings.append(warning)
             scheduling.tight_timer()
             self.policy_applied.set()
             args = self._args()

@@ -6,8 +6,8 @@ start (both processes read the same clock): it includes the wait for the bridge'
 
 The floor: a plain zenoh publisher in a process of its own, on the CPUs the server's edge has
 (all but the servo's), the state's size every period, with the bridge's publisher options, to a
-subscriber that runs the same code as the server's, in blocks alternated with the server's. ``--load`` repeats the comparison beside the loads of
-``bench servo --load``.
+subscriber that runs the same code as the server's, in blocks alternated with the server's.
+``--load`` repeats the comparison beside the loads of ``bench servo --load``.
 
 The subscriber runs off the servo's CPU, as every process on a machine set up for the server
 does (README, 'Real-time scheduling'): a thread the kernel puts on that CPU waits behind the
@@ -41,7 +41,7 @@ from ..servo.clock import missed_deadlines
 from ..servo.loop import CT
 from ..transport import wire
 from ..transport.bridge import ZenohBridge
-from .servo import LOADS, load, timing
+from .servo import LOADS, STARTUP_S, load, timing
 
 SUBSCRIBER = textwrap.dedent(
     """
@@ -93,18 +93,18 @@ FLOOR = textwrap.dedent(
 )
 
 
-STARTUP_S = 1.0
 SWAP_WINDOW_S = 2.0
 
 
-def subscriber_cpus(config: Config, roaming: bool) -> set[int]:
-    """The CPUs a subscriber (or the floor's publisher) may run on: all of them, or all but the servo's."""
-    return set(scheduling.PROCESS_CPUS) - ({Server.pinned_cpu(config)} if not roaming else set())
+def client_cpus(config: Config, roaming: bool) -> str:
+    """The CPUs a subscriber or the floor's publisher may run on, as its argument: all of them
+    (``roaming``), or all but the servo's."""
+    cpus = set(scheduling.PROCESS_CPUS) - (set() if roaming else {Server.pinned_cpu(config)})
+    return ",".join(map(str, sorted(cpus)))
 
 
-def _subscriber(endpoint: str, out: Path, cpus: set[int]) -> subprocess.Popen:
-    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(out), ",".join(map(str, sorted(cpus)))], stdout=subprocess.PIPE,
-                           text=True)  # fmt: skip
+def _subscriber(endpoint: str, out: Path, cpus: str) -> subprocess.Popen:
+    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(out), cpus], stdout=subprocess.PIPE, text=True)
     sub.stdout.readline()
     return sub
 
@@ -114,12 +114,12 @@ def _floor_block(config: Config, seconds: float, out: Path, roaming: bool = Fals
     after the first STARTUP_S."""
     endpoint = f"tcp/127.0.0.1:{_port()}"
     period = int(round(1e9 / config.servo.rate_hz))
-    edge_cpus = ",".join(map(str, sorted(subscriber_cpus(config, roaming=False))))
+    edge_cpus = client_cpus(config, roaming=False)
     pub = subprocess.Popen([sys.executable, "-c", FLOOR, endpoint, str(wire.STATE.itemsize), str(period), str(seconds), edge_cpus],
                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
     try:
         pub.stdout.readline()
-        sub = _subscriber(endpoint, out, subscriber_cpus(config, roaming))
+        sub = _subscriber(endpoint, out, client_cpus(config, roaming))
         time.sleep(1.0)  # as for the server: let the subscription reach the publisher
         pub.stdin.write("go\n")
         pub.stdin.flush()
@@ -149,7 +149,7 @@ def _block(config: Config, seconds: float, publish: bool, out: Path, roaming: bo
     sub = None
     if publish:
         server.attach(ZenohBridge(server, cfg.zenoh))
-        sub = _subscriber(endpoint, out, subscriber_cpus(config, roaming))
+        sub = _subscriber(endpoint, out, client_cpus(config, roaming))
         time.sleep(1.0)  # let the subscription reach the server
     server.start(duration_s=seconds)
     swap_tick = None
@@ -223,12 +223,10 @@ def run(config: Config, args) -> dict:
             with_pub.append(_pair(config, seconds, Path(tmp), False, kept_off))
             _pair(config, seconds, Path(tmp), True, roaming)
             without.append(_block(config, seconds, False, Path(tmp) / "none.npz")[0])
-        swaps = kept_off["swap_window_missed"] + roaming["swap_window_missed"]
         result = _against_floor(kept_off) | {
             "roaming": _against_floor(roaming),
             "servo_with_publishing": timing(np.concatenate(with_pub), period),
             "servo_without_publishing": timing(np.concatenate(without), period),
-            "scene_swaps": {"count": len(swaps), "missed_deadlines_within_500_ticks": swaps},
             "targets": {"p50_ratio_to_floor_max": 1.5, "p99_ratio_to_floor_max (idle)": 2.0, "delivered_share": 1.0},
         }  # fmt: skip
         if getattr(args, "load", False):

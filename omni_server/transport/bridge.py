@@ -144,7 +144,7 @@ class ZenohBridge:
             for i in range(len(msgs)):
                 pub.put(raw[i * size : (i + 1) * size])
         self._changes(batch)
-        self._window.append((batch["t_ns"], batch["period_error_ns"], batch["flags"], batch["force"]))  # views: cheap now
+        self._window.append((batch["t_ns"], batch["period_error_ns"], batch["flags"], batch["force"]))  # views, joined in _stats
         now = time.monotonic()
         if now >= self._next_stats:
             self._next_stats = now + 1.0 / self.zc.stats_hz
