@@ -72,10 +72,13 @@ def test_ring_readers_count_what_they_missed():
     ring.i8[:, 0] = np.arange(1024)
     ring.head[0] = 1000
     assert len(reader.drain()) == 1000 and reader.missed == 0
-    ring.head[0] = 3500  # the producer lapped this reader
+    ring.head[0] = 1500  # across the end of the ring: slots 1000-1023, then 0-475
+    assert reader.drain()["tick"].tolist() == [n % 1024 for n in range(1000, 1500)]
+    ring.head[0] = 4000  # the producer lapped this reader
     got = reader.drain()
-    assert reader.missed == 3500 - 1024 - 1000 and len(got) == 1024
+    assert reader.missed == 4000 - 1024 - 1500 and len(got) == 1024
     assert got.dtype == TICK_DTYPE
+    assert got["tick"].tolist() == [n % 1024 for n in range(4000 - 1024, 4000)]  # oldest first
 
 
 # --- press: the hand is a spring, the wall another ---------------------------------------------
