@@ -6,8 +6,12 @@ start (both processes read the same clock): it includes the wait for the bridge'
 
 The floor: a plain zenoh publisher in a process of its own, on the CPUs the server's edge has
 (all but the servo's), the state's size every period, with the bridge's publisher options, to a
-subscriber that runs the same code as the server's, in blocks alternated with the server's.
-``--load`` repeats the comparison beside the loads of ``bench servo --load``.
+subscriber that runs the same code as the server's, in blocks alternated with the server's. It
+runs beside a servo that publishes nothing (the same config, the servo's figures without
+publishing), so that both see the same machine and differ only in the path to the subscriber: a
+spinning servo alone raised the floor's p99 from 241 to 410 us here. The floor with no servo
+beside it is reported too (``floor_alone_latency_us``). ``--load`` repeats the comparison beside
+the loads of ``bench servo --load``.
 
 The subscriber runs off the servo's CPU, as every process on a machine set up for the server
 does (README, 'Real-time scheduling'): a thread the kernel puts on that CPU waits behind the
@@ -50,12 +54,14 @@ SUBSCRIBER = textwrap.dedent(
     from omni_server.config import ZenohConfig
     from omni_server.transport.bridge import keys, session_config
     zc = ZenohConfig(connect=(sys.argv[1],), listen=())
-    got = []
-    def arrived(sample):  # timed on arrival, before any decoding beyond the two integers
-        now = time.monotonic_ns()
-        got.append((now, *struct.unpack_from("<qq", bytes(sample.payload), 8)))
+    got, joints = [], []
+    def arrival(into):
+        def arrived(sample):  # timed on arrival, before any decoding beyond the two integers
+            now = time.monotonic_ns()
+            into.append((now, *struct.unpack_from("<qq", bytes(sample.payload), 8)))
+        return arrived
     with zenoh.open(session_config(zc, listen=False)) as session:
-        sub = session.declare_subscriber(keys(zc)["state"], arrived)
+        subs = [session.declare_subscriber(keys(zc)[topic], arrival(into)) for topic, into in (("state", got), ("joint_states", joints))]
         print("ready", flush=True)
         seen = -1
         while True:  # until 3 s without a message after the first
@@ -63,8 +69,8 @@ SUBSCRIBER = textwrap.dedent(
             if len(got) == seen and seen > 0:
                 break
             seen = len(got)
-    a = np.array(got, dtype=np.int64).reshape(-1, 3)
-    np.savez(sys.argv[2], ticks=a[:, 1], latency_ns=a[:, 0] - a[:, 2])
+    a, j = (np.array(x, dtype=np.int64).reshape(-1, 3) for x in (got, joints))
+    np.savez(sys.argv[2], ticks=a[:, 1], latency_ns=a[:, 0] - a[:, 2], joint_ticks=j[:, 1], joint_latency_ns=j[:, 0] - j[:, 2])
     """
 )
 
@@ -109,12 +115,17 @@ def _subscriber(endpoint: str, out: Path, cpus: str) -> subprocess.Popen:
     return sub
 
 
-def _floor_block(config: Config, seconds: float, out: Path, roaming: bool = False) -> np.ndarray:
+def _floor_block(config: Config, seconds: float, out: Path, roaming: bool = False, beside: list | None = None) -> np.ndarray:
     """The plain publisher for ``seconds``; returns its latencies (ns) as the subscriber saw them,
-    after the first STARTUP_S."""
+    after the first STARTUP_S. With ``beside`` (a list), a servo that publishes nothing runs all
+    the while, and its period errors (ns) are added to the list."""
     endpoint = f"tcp/127.0.0.1:{_port()}"
     period = int(round(1e9 / config.servo.rate_hz))
     edge_cpus = client_cpus(config, roaming=False)
+    server = None
+    if beside is not None:
+        server = Server(config, sinks=[lambda b: beside.append(b["period_error_ns"].copy())])
+        server.start()
     pub = subprocess.Popen([sys.executable, "-c", FLOOR, endpoint, str(wire.STATE.itemsize), str(period), str(seconds), edge_cpus],
                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
     try:
@@ -127,6 +138,8 @@ def _floor_block(config: Config, seconds: float, out: Path, roaming: bool = Fals
         sub.wait(timeout=60)
     finally:
         pub.kill()
+        if server is not None:
+            server.stop()
     got = np.load(out)
     return got["latency_ns"][got["ticks"] >= STARTUP_S * config.servo.rate_hz]
 
@@ -137,41 +150,38 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _block(config: Config, seconds: float, publish: bool, out: Path, roaming: bool = False) -> tuple[np.ndarray, dict | None]:
-    """One run of ``seconds``; when publishing, a subscriber process times the ticks and, half-way,
-    a client swaps the scene. Returns (period errors ns, delivery figures: the latencies of the
+def _block(config: Config, seconds: float, out: Path, roaming: bool = False) -> tuple[np.ndarray, dict]:
+    """One publishing run of ``seconds``: a subscriber process times the ticks and, half-way, a
+    client swaps the scene. Returns (period errors ns, delivery figures: the latencies of the
     first STARTUP_S, of the SWAP_WINDOW_S after the swap, and of the rest)."""
-    port = _port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{_port()}"
     cfg = replace(config, zenoh=replace(config.zenoh, listen=(endpoint,)), control=replace(config.control, allow_remote=True))
     errors, ticks = [], []
     server = Server(cfg, sinks=[lambda b: (errors.append(b["period_error_ns"].copy()), ticks.append(b["tick"].copy()))])
-    sub = None
-    if publish:
-        server.attach(ZenohBridge(server, cfg.zenoh))
-        sub = _subscriber(endpoint, out, client_cpus(config, roaming))
-        time.sleep(1.0)  # let the subscription reach the server
+    server.attach(ZenohBridge(server, cfg.zenoh))
+    sub = _subscriber(endpoint, out, client_cpus(config, roaming))
+    time.sleep(1.0)  # let the subscription reach the server
     server.start(duration_s=seconds)
-    swap_tick = None
-    if publish:
-        time.sleep(seconds / 2)
-        with Client(endpoint) as client:
-            swap_tick = int(server.control.i8[CT.ticks])
-            client.load_scene((REPO / "scenes" / "thin_plate.toml").read_text())
+    time.sleep(seconds / 2)
+    with Client(endpoint) as client:
+        swap_tick = int(server.control.i8[CT.ticks])
+        client.load_scene((REPO / "scenes" / "thin_plate.toml").read_text())
     server.wait(seconds + 30)
     summary = server.stop()
     err, tick = np.concatenate(errors), np.concatenate(ticks)
-    delivered = None
-    if sub is not None:
-        sub.wait(timeout=60)
-        got = np.load(out)
-        near_swap = np.abs(tick - swap_tick) <= 500
-        rate, lat, t = config.servo.rate_hz, got["latency_ns"], got["ticks"]
-        starting, swapping = t < STARTUP_S * rate, (t >= swap_tick) & (t < swap_tick + SWAP_WINDOW_S * rate)
-        delivered = {"ticks": summary["ticks"], "received": int(len(t)), "latency_ns": lat[~starting & ~swapping],
-                     "startup_latency_ns": lat[starting], "swap_latency_ns": lat[swapping],
-                     "swap_window_missed": missed_deadlines(err[near_swap], server.period_ns)}  # fmt: skip
-    return err, delivered
+    sub.wait(timeout=60)
+    got = np.load(out)
+    rate = config.servo.rate_hz
+
+    def steady(t):  # after the start, outside the swap's window
+        return (t >= STARTUP_S * rate) & ((t < swap_tick) | (t >= swap_tick + SWAP_WINDOW_S * rate))
+
+    lat, t = got["latency_ns"], got["ticks"]
+    starting, swapping = t < STARTUP_S * rate, (t >= swap_tick) & (t < swap_tick + SWAP_WINDOW_S * rate)
+    return err, {"ticks": summary["ticks"], "received": int(len(t)), "latency_ns": lat[steady(t)],
+                 "joint_states_latency_ns": got["joint_latency_ns"][steady(got["joint_ticks"])],
+                 "startup_latency_ns": lat[starting], "swap_latency_ns": lat[swapping],
+                 "swap_window_missed": missed_deadlines(err[np.abs(tick - swap_tick) <= 500], server.period_ns)}  # fmt: skip
 
 
 def percentiles_us(latency_ns: np.ndarray) -> dict:
@@ -179,15 +189,16 @@ def percentiles_us(latency_ns: np.ndarray) -> dict:
     return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
 
 
-def _pair(config: Config, seconds: float, tmp: Path, roaming: bool, acc: dict) -> np.ndarray:
-    """One server block and one floor block, added to ``acc``; returns the server's period errors."""
+def _pair(config: Config, seconds: float, tmp: Path, roaming: bool, acc: dict, quiet: list) -> np.ndarray:
+    """One server block and one floor block beside a servo that publishes nothing (whose period
+    errors go to ``quiet``), added to ``acc``; returns the publishing server's period errors."""
     n = len(acc.setdefault("latency_ns", []))
-    err, d = _block(config, seconds, True, tmp / f"served{n}.npz", roaming)
-    for key in ("latency_ns", "startup_latency_ns", "swap_latency_ns"):
+    err, d = _block(config, seconds, tmp / f"served{n}.npz", roaming)
+    for key in ("latency_ns", "joint_states_latency_ns", "startup_latency_ns", "swap_latency_ns"):
         acc.setdefault(key, []).append(d[key])
     acc.setdefault("swap_window_missed", []).append(d["swap_window_missed"])
     acc["sent"], acc["received"] = acc.get("sent", 0) + d["ticks"], acc.get("received", 0) + d["received"]
-    acc.setdefault("floor", []).append(_floor_block(config, seconds, tmp / f"floor{n}.npz", roaming))
+    acc.setdefault("floor", []).append(_floor_block(config, seconds, tmp / f"floor{n}.npz", roaming, beside=quiet))
     return err
 
 
@@ -200,16 +211,18 @@ def _against_floor(acc: dict) -> dict:
             "p99_ratio_to_floor": ours["p99"] / plain["p99"], "block_ratios_to_floor": ratios,
             "median_block_p99_ratio_to_floor": float(np.median(ratios["p99"])),
             "delivered_share": acc["received"] / acc["sent"], "ticks_sent": acc["sent"],
+            "joint_states_latency_us": percentiles_us(np.concatenate(acc["joint_states_latency_ns"])),
             "startup_latency_us": percentiles_us(np.concatenate(acc["startup_latency_ns"])),
             "swap_latency_us": percentiles_us(np.concatenate(acc["swap_latency_ns"])),
-            "swap_window_missed": acc["swap_window_missed"]}  # fmt: skip
+            "swap_window_missed": acc["swap_window_missed"]} | (
+            {"floor_alone_latency_us": percentiles_us(np.concatenate(acc["floor_alone"]))} if "floor_alone" in acc else {})  # fmt: skip
 
 
 def latency_against_floor(config: Config, blocks: int, seconds: float, tmp: Path) -> dict:
     """The server's state latency and the plain publisher's, alternated block by block."""
     acc = {}
     for _ in range(blocks):
-        _pair(config, seconds, tmp, False, acc)
+        _pair(config, seconds, tmp, False, acc, [])
     return _against_floor(acc)
 
 
@@ -220,9 +233,9 @@ def run(config: Config, args) -> dict:
     kept_off, roaming, with_pub, without = {}, {}, [], []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(blocks):
-            with_pub.append(_pair(config, seconds, Path(tmp), False, kept_off))
-            _pair(config, seconds, Path(tmp), True, roaming)
-            without.append(_block(config, seconds, False, Path(tmp) / "none.npz")[0])
+            with_pub.append(_pair(config, seconds, Path(tmp), False, kept_off, without))
+            _pair(config, seconds, Path(tmp), True, roaming, without)
+            kept_off.setdefault("floor_alone", []).append(_floor_block(config, seconds, Path(tmp) / "alone.npz"))
         result = _against_floor(kept_off) | {
             "roaming": _against_floor(roaming),
             "servo_with_publishing": timing(np.concatenate(with_pub), period),
