@@ -28,3 +28,21 @@ def test_a_recording_from_before_the_plumbing_refactor_resimulates_bit_for_bit(t
     assert len(again) == len(recorded)
     for name in (n for n in recorded.dtype.names if n != "compute_ns"):
         assert np.array_equal(recorded[name], again[name], equal_nan=True), name
+
+
+def test_info_analyze_and_recover_still_read_a_recording_of_column_batches(tmp_path):
+    # The tick channel was 100-record column batches (omni_server.columns/1) before it became a
+    # ROS 2 message a tick; that file must read as it did.
+    recorded = read(BEFORE_THE_PLUMBING_REFACTOR)[0]
+    assert len(recorded) == 3050 and np.array_equal(recorded["tick"], np.arange(3050))
+    info = run_cli("info", BEFORE_THE_PLUMBING_REFACTOR, timeout=120)
+    assert info.returncode == 0, info.stderr
+    d = json.loads(info.stdout)
+    assert d["ticks"] == 3050 and d["channels"]["/omni0/ticks"] == 31 and d["gaps"]["missing_records"] == []
+    analysis = run_cli("analyze", BEFORE_THE_PLUMBING_REFACTOR, "--out", tmp_path / "figures", timeout=300)
+    assert analysis.returncode == 0, analysis.stderr
+    assert any((tmp_path / "figures").glob("*.png"))
+    out = tmp_path / "recovered.mcap"
+    recovered = run_cli("recover", BEFORE_THE_PLUMBING_REFACTOR, "--out", out, timeout=120)
+    assert recovered.returncode == 0, recovered.stderr
+    assert read(out)[0].tobytes() == recorded.tobytes()

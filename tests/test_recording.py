@@ -7,28 +7,38 @@ import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
+from mcap.writer import Writer
+from mcap_ros2.decoder import DecoderFactory
 
 from omni_server.config import load_config
 from omni_server.drivers.sim import SimDriver
 from omni_server.recording import foxglove, ticks
 from omni_server.recording.reader import read
 from omni_server.recording.resim import Resimulation
-from omni_server.recording.writer import BATCH, Recorder
+from omni_server.recording.writer import Recorder
 from omni_server.scene import load_scene
 from omni_server.server import Server
 from omni_server.servo.loop import CT
+from omni_server.servo.record import TICK_DTYPE
 
 from .conftest import ROOT, run_cli
 from .test_servo import REMOTE_WALL, Collect
 
 
 def read_ticks(path):
+    """The tick channel as records, decoded by mcap_ros2 from the message definition in the file
+    alone (not this project's reader), with each message's log and publish time."""
     with open(path, "rb") as f:
-        reader = make_reader(f)
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
-        batches = [ticks.decode(m.data) for _, _, m in reader.iter_messages(topics=["/omni0/ticks"])]
+        decoded = [(m.log_time, m.publish_time, msg) for _, _, m, msg in reader.iter_decoded_messages(topics=["/omni0/ticks"])]
         metadata = {r.name: r.metadata for r in reader.iter_metadata()}
-    return summary, np.concatenate(batches), metadata
+    records = np.zeros(len(decoded), dtype=TICK_DTYPE)
+    for i, (_, _, msg) in enumerate(decoded):
+        for name in TICK_DTYPE.names:
+            records[i][name] = getattr(msg, name)
+    times = np.array([(log, publish) for log, publish, _ in decoded], dtype=np.int64).reshape(-1, 2)
+    return summary, records, metadata, times
 
 
 def test_a_recording_holds_every_tick_equal_to_the_live_records(tmp_path):
@@ -40,18 +50,46 @@ def test_a_recording_holds_every_tick_equal_to_the_live_records(tmp_path):
     server.start(duration_s=3.0)
     server.wait(60)
     summary = server.stop()
-    mcap_summary, recorded, metadata = read_ticks(tmp_path / "r.mcap")
+    mcap_summary, recorded, metadata, times = read_ticks(tmp_path / "r.mcap")
     assert len(recorded) == summary["ticks"] == recorder.ticks
     assert np.array_equal(recorded["tick"], np.arange(len(recorded)))
+    for name in TICK_DTYPE.names:  # every field of every tick, as the loop wrote it
+        assert np.array_equal(recorded[name], sink.records[name], equal_nan=True), name
     assert recorded.tobytes() == sink.records.tobytes()
+    offset = int(metadata["omni_server"]["clock_offset_ns"])
+    assert np.array_equal(times[:, 0], sink.records["t_ns"] + offset) and np.array_equal(times[:, 1], times[:, 0]), "stamped with the tick's time"
+    assert read(tmp_path / "r.mcap")[0].tobytes() == sink.records.tobytes(), "the project's reader agrees"
     assert np.isnan(recorded["gimbal"]).all() and np.isnan(recorded["orientation"]).all(), "the sim measures no stylus pose"
     stats = mcap_summary.statistics
     tick_channel = next(c.id for c in mcap_summary.channels.values() if c.topic == "/omni0/ticks")
-    assert stats.channel_message_counts[tick_channel] == -(-len(recorded) // BATCH)
+    assert stats.channel_message_counts[tick_channel] == len(recorded)
     assert sum(stats.channel_message_counts.values()) == stats.message_count and len(mcap_summary.chunk_indexes) > 1
     schema = mcap_summary.schemas[mcap_summary.channels[tick_channel].schema_id]
-    assert schema.name == ticks.SCHEMA_NAME and [f["name"] for f in json.loads(schema.data)["fields"]][:3] == ["tick", "t_ns", "q"]
+    channel = mcap_summary.channels[tick_channel]
+    assert (schema.name, schema.encoding, channel.message_encoding) == ("omni_server/msg/Tick", "ros2msg", "cdr")
     assert metadata["scene"]["name"] == "default" and json.loads(metadata["config"]["json"])["device"]["model"] == "omni"
+
+
+def test_the_reader_finds_the_ticks_among_other_messages_chunked_or_not(tmp_path):
+    # Written by another tool: display-like messages between the ticks, in small chunks that
+    # split the ticks, and once with no chunks at all.
+    rng = np.random.default_rng(3)
+    records = np.zeros(2500, dtype=TICK_DTYPE)
+    records["tick"], records["t_ns"] = np.arange(2500), 10**9 + np.arange(2500) * 10**6
+    records["force"] = rng.normal(size=(2500, 3))
+    for chunked in (True, False):
+        path = tmp_path / f"other{chunked}.mcap"
+        with open(path, "wb") as f:
+            w = Writer(f, chunk_size=20_000, use_chunking=chunked)
+            w.start(profile="", library="a test")
+            tick = w.register_channel("/omni0/ticks", "cdr", w.register_schema(ticks.SCHEMA_NAME, "ros2msg", ticks.schema()))
+            other = w.register_channel("/other", "json", w.register_schema("other", "jsonschema", b"{}"))
+            for i, data in enumerate(ticks.payloads(records)):
+                w.add_message(tick, log_time=int(records["t_ns"][i]), data=data, publish_time=0, sequence=i)
+                if i % 7 == 0:  # a message of the tick's length too, on another channel
+                    w.add_message(other, log_time=int(records["t_ns"][i]), data=bytes(len(data)), publish_time=0)
+            w.finish()
+        assert read(path)[0].tobytes() == records.tobytes(), f"chunked={chunked}"
 
 
 def test_a_30_s_run_records_every_tick_the_loop_ran_in_under_160_bytes_each(tmp_path):
@@ -59,7 +97,7 @@ def test_a_30_s_run_records_every_tick_the_loop_ran_in_under_160_bytes_each(tmp_
     r = run_cli("run", "--duration", "30", "--record", path, "--set", "zenoh.enabled=false", timeout=400, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     stats = json.loads(r.stdout.splitlines()[-1].split("loop stats: ")[1])
-    _, recorded, _ = read_ticks(path)
+    _, recorded, _, _ = read_ticks(path)
     assert len(recorded) == stats["ticks"] == stats["recording"]["ticks"]
     assert path.stat().st_size / len(recorded) <= 160
 
@@ -71,7 +109,7 @@ def test_info_describes_a_recording_and_bad_files_get_clear_errors(tmp_path):
     info = run_cli("info", path, timeout=120)
     assert info.returncode == 0, info.stderr
     d = json.loads(info.stdout)
-    assert d["ticks"] >= 2000 and d["channels"]["/omni0/ticks"] == -(-d["ticks"] // BATCH)
+    assert d["ticks"] >= 2000 and d["channels"]["/omni0/ticks"] == d["ticks"]
     assert d["gaps"]["missing_records"] == [] and d["configured_rate_hz"] == 1000.0
     t = read(path)[0]["t_ns"]
     assert d["tick_rate_hz"] == pytest.approx((len(t) - 1) * 1e9 / (t[-1] - t[0]), rel=1e-9) and d["tick_rate_hz"] < 1001

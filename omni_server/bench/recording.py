@@ -4,8 +4,8 @@ read back, re-simulated and analysed.
 All on the configuration given (the defaults: the simulated device's demo script on the default
 scene), zenoh off. A source recording made first (with ``Recorder``, as ``run --record``) gives
 the file figures: bytes per tick of the whole file and of a file holding only the tick channel
-(the same records in BATCH-record messages, same zstd chunks), ``reader.read`` and
-``ticks.decode`` throughput (ticks/s), and ``Resimulation.run`` speed (recorded seconds per
+(the same messages, one a tick, in the same zstd chunks), ``reader.read`` throughput (ticks/s)
+on both, and ``Resimulation.run`` speed (recorded seconds per
 second; compiled first, untimed). Then the servo runs in alternating blocks with and without a
 ``Recorder``, and each side's period error (p50/p99/p99.9/max) and missed deadlines are the
 median over its blocks. Last, the source recording is tiled into one hour (ticks, times and
@@ -24,14 +24,13 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from ..analysis import recording as analysis
 from ..config import Config
 from ..recording import reader, ticks
 from ..recording.resim import Resimulation, compare, recorded_config, recorded_scene
-from ..recording.writer import BATCH, CHUNK_BYTES, Recorder, write_records
+from ..recording.writer import CHUNK_BYTES, Recorder, write_records
 from ..server import Server
 from . import median_s
 from .servo import timing
@@ -42,7 +41,7 @@ from .servo import timing
 SERVO_TARGETS = {"period_error_p99_us_max": 20.0, "p99_increase_us_max": 5.0, "excess_missed_share_max": 1e-4,
                  "recorder_records_dropped": 0}  # fmt: skip
 TICK_BYTES_MAX = 160
-DECODE_TICKS_PER_S_MIN = 200_000
+DECODE_TICKS_PER_S_MIN = 1_000_000
 RESIM_REAL_TIME_MIN = 50
 ANALYSIS_S_MAX = 60.0
 
@@ -117,16 +116,14 @@ def servo_side_by_side(config: Config, pairs: int, block_s: float, tmp: Path) ->
 
 
 def _tick_channel_file(records: np.ndarray, path: Path, device: str) -> int:
-    """The records as a recording's tick channel alone (same batches and chunks); its size."""
+    """The records as a recording's tick channel alone (same messages and chunks); its size."""
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         w.start(profile="", library="omni_server bench")
         schema = w.register_schema(ticks.SCHEMA_NAME, ticks.SCHEMA_ENCODING, ticks.schema())
         channel = w.register_channel(f"/{device}/ticks", ticks.MESSAGE_ENCODING, schema)
-        for seq, i in enumerate(range(0, len(records), BATCH)):
-            part = records[i : i + BATCH]
-            t = int(part["t_ns"][0])
-            w.add_message(channel, log_time=t, data=ticks.encode(part), publish_time=t, sequence=seq)
+        for seq, (t, data) in enumerate(zip(records["t_ns"].tolist(), ticks.payloads(records))):
+            w.add_message(channel, log_time=t, data=data, publish_time=t, sequence=seq)
         w.finish()
     return path.stat().st_size
 
@@ -141,21 +138,19 @@ def file_figures(path: Path, records: np.ndarray, device: str, tmp: Path) -> dic
         "whole_file_bytes_per_tick": whole,
         "tick_channel_bytes_per_tick": tick_only,
         "other_channels_bytes_per_tick": whole - tick_only,
-        "target": {"tick_channel_bytes_per_tick_max": TICK_BYTES_MAX},
-        "meets_target": bool(tick_only <= TICK_BYTES_MAX),
+        "target": {"whole_file_bytes_per_tick_max": TICK_BYTES_MAX},
+        "meets_target": bool(whole <= TICK_BYTES_MAX),
     }
 
 
-def decode_figures(path: Path, n: int, repeats: int) -> dict:
-    with open(path, "rb") as f:
-        datas = [m.data for _, c, m in make_reader(f).iter_messages() if c.message_encoding == ticks.MESSAGE_ENCODING]
+def decode_figures(path: Path, tick_only: Path, n: int, repeats: int) -> dict:
     read_s = median_s(lambda: reader.read(path), repeats)
-    decode_s = median_s(lambda: [ticks.decode(d) for d in datas], repeats)
+    tick_only_s = median_s(lambda: reader.read(tick_only), repeats)
     return {
         "ticks": n,
         "repeats": repeats,
         "reader_read_ticks_per_s": n / read_s,
-        "ticks_decode_ticks_per_s": n / decode_s,
+        "tick_channel_only_ticks_per_s": n / tick_only_s,
         "target": {"reader_read_ticks_per_s_min": DECODE_TICKS_PER_S_MIN},
         "meets_target": bool(n / read_s >= DECODE_TICKS_PER_S_MIN),
     }
@@ -272,7 +267,7 @@ def run(config: Config, args) -> dict:
             "source_recording_s": source_s,
             "bytes_per_tick": file_figures(source, records, config.zenoh.device, tmp),
             "servo": servo_side_by_side(config, pairs, block_s, tmp),
-            "decode": decode_figures(source, len(records), repeats),
+            "decode": decode_figures(source, tmp / "ticks_only.mcap", len(records), repeats),
             "resimulation": resim_figures(source, repeats),
             "analysis": analysis_figures(source, records[: int(round(source_s * config.servo.rate_hz))], metadata, long_s, tmp),
         }

@@ -5,12 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import get_chunk_data_stream
 
 from .. import faults
 from ..errors import OmniError
-from . import ticks
+from ..servo.record import LE_DTYPE
+from . import columns, ticks
 
 
 class RecordingError(OmniError):
@@ -44,15 +49,35 @@ def read(path: str | Path):
             channels = summary.channels
             counts = {channels[i].topic: n for i, n in summary.statistics.channel_message_counts.items()}
             # Only the tick channel is decoded: the display channels hold most of the messages.
-            topics = [c.topic for c in channels.values() if c.message_encoding == ticks.MESSAGE_ENCODING]
-            batches = [ticks.decode(message.data) for _, _, message in reader.iter_messages(topics=topics)] if topics else []
+            tick = [c.id for c in channels.values() if c.message_encoding == ticks.MESSAGE_ENCODING
+                    and summary.schemas.get(c.schema_id) and summary.schemas[c.schema_id].name == ticks.SCHEMA_NAME]  # fmt: skip
+            old = [c.topic for c in channels.values() if c.message_encoding == columns.MESSAGE_ENCODING]
+            if tick:
+                batches = _tick_messages(f, reader, summary, tick[0])
+            else:  # a recording from before the tick channel was a ROS 2 message
+                batches = [columns.decode(message.data) for _, _, message in reader.iter_messages(topics=old)] if old else []
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        except (McapError, ValueError, EOFError, KeyError) as e:
+        except (McapError, ValueError, EOFError, KeyError, zstandard.ZstdError) as e:
             raise RecordingError(path, f"corrupt or truncated ({type(e).__name__}: {e}); if the recorder was killed, "
                                        f"`omni-server recover {path}` rewrites what is readable into a valid file") from None  # fmt: skip
     if not batches:
         raise RecordingError(path, "holds no tick channel")
     return np.concatenate(batches), counts, metadata
+
+
+def _tick_messages(f, reader, summary, channel: int) -> list[np.ndarray]:
+    """The tick channel's records, chunk by chunk in file order (the order written)."""
+    if not summary.chunk_indexes:  # an unchunked file (another tool's): message by message
+        data = b"".join(m.data[len(ticks.CDR_LE):] for _, c, m in reader.iter_messages(log_time_order=False) if c.id == channel)
+        return [np.frombuffer(data, dtype=LE_DTYPE).astype(ticks.TICK_DTYPE)]
+    batches = []
+    for index in sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset):
+        if channel not in index.message_index_offsets:
+            continue  # a chunk of display messages only
+        f.seek(index.chunk_start_offset + 9)  # past the record's opcode and length
+        stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(f)), validate_crc=True)
+        batches.append(ticks.scan_chunk(stream.read(size), channel))
+    return batches
 
 
 def describe(path: str | Path) -> dict:

@@ -1,7 +1,7 @@
 """Writing recordings (docs/architecture.md): never on the servo thread.
 
-``RecordingWriter`` is one MCAP file: the tick channel ``/<device>/ticks`` (every tick, column
-batches, ``recording/ticks.py``), the Foxglove channels at display rate (``recording/foxglove.py``:
+``RecordingWriter`` is one MCAP file: the tick channel ``/<device>/ticks`` (a ROS 2 message a
+tick, ``recording/ticks.py``), the Foxglove channels at display rate (``recording/foxglove.py``:
 ``tf``, ``joint_states``, ``haptics``; ``scene`` on each scene; ``log`` for start, stop, faults and
 commands) and the metadata (config, scene text, device, software, start tip). zstd chunks of about
 a second, flushed to the OS as they close, so ``kill -9`` loses at most the chunk being built
@@ -30,9 +30,7 @@ from ..servo.scheduling import yield_to_servo
 from ..servo.loop import CT, EXIT_MAX_TICKS, EXIT_STOP
 from . import foxglove, ticks
 
-#: Records per tick message: 100 ms at 1 kHz.
-BATCH = 100
-#: Uncompressed bytes per chunk: about 0.9 s of ticks at 1 kHz, with the display channels.
+#: Uncompressed bytes per chunk: about 0.6 s of ticks at 1 kHz, with the display channels.
 CHUNK_BYTES = 256 * 1024
 DISPLAY_HZ = 60.0
 #: Flags logged when they rise and when they clear: the ones that zero the force, and shutdown.
@@ -65,7 +63,6 @@ class RecordingWriter:
         self._sequence = dict.fromkeys(self._channels, 0)
         for name, data in metadata.items():
             self._mcap.add_metadata(name, data)
-        self._pending: list[np.ndarray] = []
         self._display_slot: int | None = None
         self._t0: int | None = None
         self._flags = 0
@@ -84,19 +81,15 @@ class RecordingWriter:
     def scene(self, t_ns: int, scene) -> None:
         self._put("scene", t_ns, foxglove.scene_meshes(t_ns + self.offset, scene).SerializeToString())
 
-    def write_ticks(self, batch: np.ndarray, final: bool = False) -> None:
-        """Records in tick order: whole batches of BATCH go out (and, when final, the rest); the
-        display channels and fault logs follow them."""
+    def write_ticks(self, batch: np.ndarray) -> None:
+        """Records in tick order, each a message at its tick's time; the display channels and
+        fault logs follow them."""
+        for t_ns, data in zip(batch["t_ns"].tolist(), ticks.payloads(batch)):
+            self._put("ticks", t_ns, data)
+        self.ticks += len(batch)
         if len(batch):
-            self._pending.append(batch)
             self._display(batch)
             self._fault_edges(batch)
-        pending = np.concatenate(self._pending) if self._pending else batch[:0]
-        while len(pending) >= BATCH or (final and len(pending)):
-            part, pending = pending[:BATCH], pending[BATCH:]
-            self._put("ticks", int(part["t_ns"][0]), ticks.encode(part))
-            self.ticks += len(part)
-        self._pending = [pending] if len(pending) else []
 
     def _display(self, batch: np.ndarray) -> None:
         """The Foxglove views, at the first tick of each display period."""
@@ -138,8 +131,7 @@ class RecordingWriter:
         self._file.flush()
 
     def finish(self) -> None:
-        """The rest of the ticks, then the summary, statistics and index."""
-        self.write_ticks(np.zeros(0, dtype=ticks.TICK_DTYPE), final=True)
+        """The summary, statistics and index."""
         self._mcap.finish()
         self._file.close()
 
@@ -164,8 +156,8 @@ def write_records(path, records: np.ndarray, metadata: dict, scene, note: str) -
     t0 = int(records["t_ns"][0]) if len(records) else 0
     writer.scene(t0, scene)
     writer.log(t0, "info", note)
-    for i in range(0, len(records), 10 * BATCH):
-        writer.write_ticks(records[i : i + 10 * BATCH])
+    for i in range(0, len(records), 1000):
+        writer.write_ticks(records[i : i + 1000])
     writer.finish()
     return writer.ticks
 
@@ -219,7 +211,7 @@ class Recorder:
                 self.error = OSError(f"{describe(self.error)}; the file was left unfinished ({describe(e)}): "
                                      f"run omni-server recover {self.path}")  # fmt: skip
             return
-        self._step(final=True)
+        self._step()
         exit_code = int(self.server.control.i8[CT.exit])
         why = {EXIT_MAX_TICKS: "duration reached", EXIT_STOP: "stop requested"}.get(exit_code, "loop ended")
         self.writer.log(python_monotonic_ns(), "info", f"stopped: {why} after {self.writer.ticks} ticks")
@@ -235,8 +227,8 @@ class Recorder:
             self.error = e
             self.server.noting = False
 
-    def _step(self, final: bool = False) -> None:
-        self.writer.write_ticks(self.reader.drain(), final)
+    def _step(self) -> None:
+        self.writer.write_ticks(self.reader.drain())
         events = self.server.events
         while events:
             self._note(*events.popleft())

@@ -6,6 +6,8 @@ Every field is 8 bytes, so the loop writes a record through two flat views of th
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 #: (name, kind, count, unit, meaning). ``kind`` is "i8" or "f8"; vectors are (x, y, z) or joints 1-3.
@@ -36,6 +38,17 @@ FIELDS = [
 TICK_DTYPE = np.dtype([(name, kind, (n,)) if n > 1 else (name, kind) for name, kind, n, _, _ in FIELDS])
 assert TICK_DTYPE.itemsize % 8 == 0
 WORDS = TICK_DTYPE.itemsize // 8
+LE_DTYPE = TICK_DTYPE.newbyteorder("<")
+LITTLE_ENDIAN = sys.byteorder == "little"
+
+
+def prefixed(records: np.ndarray, header: bytes) -> list[bytes]:
+    """Each record as a message: ``header``, then the record's bytes, little-endian (how both the
+    wire's state and a recording's tick message carry it)."""
+    # The records are little-endian already on every machine but a big-endian one (3x faster).
+    raw = (records if LITTLE_ENDIAN else records.astype(LE_DTYPE)).tobytes()
+    size = TICK_DTYPE.itemsize
+    return [header + raw[i * size : (i + 1) * size] for i in range(len(records))]
 
 
 def _columns() -> dict[str, int]:

@@ -8,27 +8,24 @@ from __future__ import annotations
 import json
 import math
 import struct
-import sys
 
 import numpy as np
 
 from ..bounded import excess
 
-from ..servo.record import TICK_DTYPE
+from ..servo.record import LE_DTYPE, prefixed
 
 VERSION = 2  # 2: the state record gained f_ext, geometry, gimbal and orientation
 HEADER = struct.Struct("<4sHH")
 FLAG_REPLAY = 1  # the message comes from a recording being replayed, not a live device
 FLAG_ORIENTATION = 2  # pose: the quaternion and gimbal angles are measured
 
-LITTLE_ENDIAN = sys.byteorder == "little"
-
 MAGIC_STATE = b"OMNS"
 MAGIC_JOINTS = b"OMNJ"
 MAGIC_POSE = b"OMNP"
 MAGIC_FORCE = b"OMNF"
 
-STATE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("record", TICK_DTYPE.newbyteorder("<"))])
+STATE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("record", LE_DTYPE)])
 JOINTS = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("tick", "<i8"), ("t_ns", "<i8"),
                    ("q", "<f8", (3,)), ("qdot", "<f8", (3,)), ("tau", "<f8", (3,))])  # fmt: skip
 POSE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("tick", "<i8"), ("t_ns", "<i8"),
@@ -69,10 +66,7 @@ def state_header(flags: int = 0) -> bytes:
 def state_payloads(records: np.ndarray, header: bytes) -> list[bytes]:
     """One ``state`` message per record, as bytes: the ``header`` (state_header), then the record
     as it is."""
-    # The records are little-endian already on every machine but a big-endian one (3x faster).
-    raw = (records if LITTLE_ENDIAN else records.astype(STATE["record"])).tobytes()
-    size = STATE["record"].itemsize
-    return [header + raw[i * size : (i + 1) * size] for i in range(len(records))]
+    return prefixed(records, header)
 
 
 def states(records: np.ndarray, flags: int = 0) -> np.ndarray:
