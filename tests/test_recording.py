@@ -5,14 +5,14 @@ import time
 
 import numpy as np
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
 
 from omni_server.config import load_config
 from omni_server.drivers.sim import SimDriver
-from omni_server.recording import foxglove, ticks
+from omni_server.recording import ticks
 from omni_server.recording.reader import read
 from omni_server.recording.resim import Resimulation
 from omni_server.recording.writer import Recorder
@@ -132,55 +132,11 @@ def test_info_describes_a_recording_and_bad_files_get_clear_errors(tmp_path):
     assert not (tmp_path / "a").exists()
 
 
-# --- the Foxglove channels ------------------------------------------------------------------------
-
-OFFICIAL = {cls.DESCRIPTOR.full_name: cls for cls in foxglove.CHANNELS.values()}
-
-
-def embedded_class(schema):
-    """The message class Foxglove would build from the schema embedded in the file."""
-    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
-    pool = descriptor_pool.DescriptorPool()
-    for f in fds.file:
-        pool.Add(f)
-    return fds, message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
-
-
-def official_files(cls):
-    """The official package's FileDescriptorProtos of ``cls`` and everything it imports."""
-    out, todo = {}, [cls.DESCRIPTOR.file]
-    while todo:
-        f = todo.pop()
-        if f.name not in out:
-            proto = descriptor_pb2.FileDescriptorProto()
-            f.CopyToProto(proto)
-            out[f.name] = proto
-            todo.extend(f.dependencies)
-    return out
+# --- the recording as a ROS 2 bag ----------------------------------------------------------------
 
 
 def unit(q):
     return abs(q.w**2 + q.x**2 + q.y**2 + q.z**2 - 1.0) < 1e-9
-
-
-def check_message(name, msg, n_points=None):
-    """What each type must hold beyond its schema: stamps, frames, names, unit quaternions."""
-    if name != "foxglove.SceneUpdate":
-        assert msg.timestamp.seconds > 1_600_000_000, "wall-clock stamps"
-    if name == "foxglove.FrameTransform":
-        assert msg.parent_frame_id == "base" and msg.child_frame_id in ("tip", "proxy") and unit(msg.rotation)
-    elif name == "foxglove.JointStates":
-        assert [j.name for j in msg.joints] == ["waist", "shoulder", "elbow"]
-        assert all(np.isfinite([j.position, j.velocity, j.effort]).all() for j in msg.joints)
-    elif name == "foxglove.Log":
-        assert msg.level in (2, 3, 4) and msg.message and msg.name == "omni_server"
-    elif name == "foxglove.SceneUpdate":
-        for e in msg.entities:
-            assert e.id and e.frame_id == "base" and e.timestamp.seconds > 1_600_000_000
-            for arrow in e.arrows:
-                assert unit(arrow.pose.orientation) and arrow.shaft_length > 0
-            for tri in e.triangles:
-                assert len(tri.indices) % 3 == 0 and max(tri.indices) < len(tri.points)
 
 
 @pytest.fixture(scope="module")
@@ -203,34 +159,55 @@ def eventful_run(tmp_path_factory):
     return path, server.stop()
 
 
-def test_every_foxglove_message_validates_against_the_official_schema_of_its_type(eventful_run):
+def test_rosbags_reads_the_recording_as_a_ros2_bag_and_every_message_matches_the_ticks(eventful_run):
+    # rosbags (the pure-Python rosbag2 library) opens only ROS 2 bags; its AnyReader builds the
+    # types it does not know (the tick message) from the definitions in the file.
     path, _ = eventful_run
-    seen = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        classes = {}
-        for schema, channel, message in reader.iter_messages():
-            if channel.message_encoding != "protobuf":
-                continue
-            assert schema.encoding == "protobuf" and schema.name in OFFICIAL
-            if schema.id not in classes:
-                fds, cls = embedded_class(schema)
-                official = official_files(OFFICIAL[schema.name])
-                assert {f.name: f for f in fds.file} == official, f"{schema.name}: not the official schema"
-                classes[schema.id] = cls
-            msg = classes[schema.id].FromString(message.data)
-            assert msg.SerializeToString() == message.data, "fields the schema does not know"
-            check_message(schema.name, msg)
-            seen.setdefault(channel.topic, []).append(msg)
-    assert set(seen) == {f"/omni0/{c}" for c in foxglove.CHANNELS}
+    records = read(path)[0]
+    with AnyReader([path]) as bag:
+        seen = {}
+        for connection, t, raw in bag.messages():
+            seen.setdefault(connection.topic, []).append((connection.msgtype, t, bag.deserialize(raw, connection.msgtype)))
+    types = {topic: {m[0] for m in msgs} for topic, msgs in seen.items()}
+    assert types == {"/omni0/ticks": {"omni_server/msg/Tick"}, "/tf": {"tf2_msgs/msg/TFMessage"},
+                     "/omni0/joint_states": {"sensor_msgs/msg/JointState"}, "/omni0/pose": {"geometry_msgs/msg/PoseStamped"},
+                     "/omni0/wrench": {"geometry_msgs/msg/WrenchStamped"}, "/omni0/haptics": {"visualization_msgs/msg/MarkerArray"},
+                     "/omni0/scene": {"visualization_msgs/msg/MarkerArray"}, "/rosout": {"rcl_interfaces/msg/Log"}}  # fmt: skip
+    ticks_back = seen["/omni0/ticks"]
+    assert len(ticks_back) == len(records)
+    for i in (0, 1, len(records) // 2, len(records) - 1):
+        for name in records.dtype.names:
+            assert np.array_equal(np.asarray(getattr(ticks_back[i][2], name)), records[i][name], equal_nan=True), name
+    offset = read_ticks(path)[2]["omni_server"]["clock_offset_ns"]
+    by_time = {int(t) + int(offset): rec for t, rec in zip(records["t_ns"], records)}  # wall-clock stamp -> its tick
     # One view per 1/60 s of recorded time that has a tick in it (a loaded machine may stretch the run).
-    t = read(path)[0]["t_ns"]
-    periods = len(np.unique((t - t[0]) // round(1e9 / 60)))
-    assert len(seen["/omni0/joint_states"]) == periods and len(seen["/omni0/tf"]) == 2 * periods
-    assert len(seen["/omni0/scene"]) == 2, "the starting scene and the one loaded"
-    assert {e.id for e in seen["/omni0/scene"][1].entities} == {"object/wall"}
-    assert any(e.id == "force" for m in seen["/omni0/haptics"] for e in m.entities), "a force arrow while in contact"
-    logs = [m.message for m in seen["/omni0/log"]]
+    periods = len(np.unique((records["t_ns"] - records["t_ns"][0]) // round(1e9 / 60)))
+    for topic in ("/tf", "/omni0/joint_states", "/omni0/pose", "/omni0/wrench", "/omni0/haptics"):
+        assert len(seen[topic]) == periods, topic
+
+    def stamp(header):
+        return header.stamp.sec * 10**9 + header.stamp.nanosec
+
+    for (_, t, js), (_, _, pose), (_, _, wrench), (_, _, tf) in zip(*(seen[k] for k in ("/omni0/joint_states", "/omni0/pose", "/omni0/wrench", "/tf"))):
+        rec = by_time[stamp(js.header)]
+        assert t == stamp(js.header), "logged at the tick's time"
+        assert list(js.name) == ["waist", "shoulder", "elbow", "yaw", "pitch", "roll"]
+        assert np.array_equal(js.position[:3], rec["q"]) and np.array_equal(js.velocity[:3], rec["qdot"]) and np.array_equal(js.effort[:3], rec["tau"])
+        assert np.isnan(js.position[3:]).all(), "the sim measures no gimbal"
+        p = pose.pose.position
+        assert [p.x, p.y, p.z] == rec["x"].tolist() and unit(pose.pose.orientation) and pose.header.frame_id == "base"
+        f = wrench.wrench.force
+        assert [f.x, f.y, f.z] == rec["force"].tolist() and by_time[stamp(wrench.header)] is rec
+        assert [(x.header.frame_id, x.child_frame_id) for x in tf.transforms] == [("base", "tip"), ("base", "proxy")]
+        v = tf.transforms[1].transform.translation
+        assert [v.x, v.y, v.z] == rec["proxy"].tolist() and all(unit(x.transform.rotation) for x in tf.transforms)
+    scenes = [m for _, _, m in seen["/omni0/scene"]]
+    assert len(scenes) == 2, "the starting scene and the one loaded"
+    assert scenes[1].markers[0].action == 3 and [m.ns for m in scenes[1].markers[1:]] == ["object/wall"], "DELETEALL, then the wall"
+    assert all(len(m.points) % 3 == 0 and m.type == 11 for s in scenes for m in s.markers[1:]), "triangle lists"
+    arrows = [m for _, _, a in seen["/omni0/haptics"] for m in a.markers if m.ns == "force"]
+    assert arrows and all(m.type == 0 and len(m.points) == 2 for m in arrows), "a force arrow from the tip while in contact"
+    logs = [m.msg for _, _, m in seen["/rosout"]]
     for needle in ("started", "remote force", "driver_error at tick 1500", "loaded from <wall>", "parameters set", "stopped"):
         assert any(needle in line for line in logs), (needle, logs)
 

@@ -155,7 +155,7 @@ def test_a_killed_recorder_leaves_all_but_the_last_second_and_recover_makes_it_w
     records, counts, metadata = read(out)
     assert np.array_equal(records["tick"], np.arange(len(records)))
     assert killed_at - records["t_ns"][-1] <= 1e9, f"lost {(killed_at - records['t_ns'][-1]) / 1e9:.2f} s"
-    assert {"config", "scene", "omni_server"} <= set(metadata) and counts["/omni0/tf"] > 0
+    assert {"config", "scene", "omni_server"} <= set(metadata) and counts["/tf"] > 0
     # The recovered file is a whole recording: it re-simulates bit for bit up to where it ends.
     r = run_cli("replay", out, "--resimulate", timeout=600)
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["bit_exact"] is True, r.stderr

@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -32,9 +32,12 @@ def recover(path: str | Path, out: str | Path) -> dict:
     stopped = "end of file"
     with src, open(out, "wb") as dst:
         writer = Writer(dst, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        writer.start(profile="", library=f"omni_server {__version__} (recovered)")
+        started = False
         try:
             for record in StreamReader(src, validate_crcs=True).records:
+                if not started:  # with the file's profile (ros2), so that ROS 2 tools read it too
+                    writer.start(profile=record.profile if isinstance(record, Header) else "", library=f"omni_server {__version__} (recovered)")
+                    started = True
                 if isinstance(record, Schema):
                     schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
                 elif isinstance(record, Channel) and record.id not in channels:

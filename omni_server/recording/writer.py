@@ -1,9 +1,10 @@
 """Writing recordings (docs/architecture.md): never on the servo thread.
 
-``RecordingWriter`` is one MCAP file: the tick channel ``/<device>/ticks`` (a ROS 2 message a
-tick, ``recording/ticks.py``), the Foxglove channels at display rate (``recording/foxglove.py``:
-``tf``, ``joint_states``, ``haptics``; ``scene`` on each scene; ``log`` for start, stop, faults and
-commands) and the metadata (config, scene text, device, software, start tip). zstd chunks of about
+``RecordingWriter`` is one MCAP file and a ROS 2 bag (profile ``ros2``, every channel CDR): the
+tick channel ``/<device>/ticks`` (a message a tick, ``recording/ticks.py``), the display channels
+at display rate (``recording/ros2.py``: ``/tf``, ``joint_states``, ``pose``, ``wrench``,
+``haptics``; ``scene`` on each scene; ``/rosout`` for start, stop, faults and commands) and the
+metadata (config, scene text, device, software, start tip). zstd chunks of about
 a second, flushed to the OS as they close, so ``kill -9`` loses at most the chunk being built
 (``omni-server recover`` rewrites the rest into a whole file).
 
@@ -21,14 +22,13 @@ from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import build_file_descriptor_set
 
 from .. import __version__, faults
 from ..errors import describe
 from ..servo.clock import python_monotonic_ns
 from ..servo.scheduling import yield_to_servo
 from ..servo.loop import CT, EXIT_MAX_TICKS, EXIT_STOP
-from . import foxglove, ticks
+from . import ros2, ticks
 
 #: Uncompressed bytes per chunk: about 0.6 s of ticks at 1 kHz, with the display channels.
 CHUNK_BYTES = 256 * 1024
@@ -51,15 +51,14 @@ class RecordingWriter:
         self.ticks = 0
         self._file = open(self.path, "wb")
         self._mcap = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self._mcap.start(profile="", library=f"omni_server {__version__}")
+        self._mcap.start(profile="ros2", library=f"omni_server {__version__}")
         schema = self._mcap.register_schema(ticks.SCHEMA_NAME, ticks.SCHEMA_ENCODING, ticks.schema())
         self._channels = {"ticks": self._mcap.register_channel(f"/{device}/ticks", ticks.MESSAGE_ENCODING, schema)}
         schemas: dict[str, int] = {}
-        for suffix, cls in foxglove.CHANNELS.items():
-            name = cls.DESCRIPTOR.full_name
-            if name not in schemas:
-                schemas[name] = self._mcap.register_schema(name, "protobuf", build_file_descriptor_set(cls).SerializeToString())
-            self._channels[suffix] = self._mcap.register_channel(f"/{device}/{suffix}", "protobuf", schemas[name])
+        for channel, (_, typename) in ros2.CHANNELS.items():
+            if typename not in schemas:
+                schemas[typename] = self._mcap.register_schema(typename, "ros2msg", ros2.schema(typename))
+            self._channels[channel] = self._mcap.register_channel(ros2.topic(channel, device), "cdr", schemas[typename])
         self._sequence = dict.fromkeys(self._channels, 0)
         for name, data in metadata.items():
             self._mcap.add_metadata(name, data)
@@ -76,10 +75,10 @@ class RecordingWriter:
         self._sequence[channel] += 1
 
     def log(self, t_ns: int, level: str, message: str) -> None:
-        self._put("log", t_ns, foxglove.log(t_ns + self.offset, level, message).SerializeToString())
+        self._put("log", t_ns, ros2.serialize(ros2.log(t_ns + self.offset, level, message)))
 
     def scene(self, t_ns: int, scene) -> None:
-        self._put("scene", t_ns, foxglove.scene_meshes(t_ns + self.offset, scene).SerializeToString())
+        self._put("scene", t_ns, ros2.serialize(ros2.scene_meshes(t_ns + self.offset, scene)))
 
     def write_ticks(self, batch: np.ndarray) -> None:
         """Records in tick order, each a message at its tick's time; the display channels and
@@ -92,7 +91,7 @@ class RecordingWriter:
             self._fault_edges(batch)
 
     def _display(self, batch: np.ndarray) -> None:
-        """The Foxglove views, at the first tick of each display period."""
+        """The display channels, at the first tick of each display period."""
         t = batch["t_ns"].astype(np.int64)
         if self._t0 is None:
             self._t0 = int(t[0])
@@ -101,10 +100,10 @@ class RecordingWriter:
         for i in np.flatnonzero(slot != previous):
             rec, t_ns = batch[i], int(t[i])
             wall = t_ns + self.offset
-            for tf in foxglove.frame_transforms(wall, rec):
-                self._put("tf", t_ns, tf.SerializeToString())
-            self._put("joint_states", t_ns, foxglove.joint_states(wall, rec).SerializeToString())
-            self._put("haptics", t_ns, foxglove.haptics(wall, rec, 2 * self.display_ns).SerializeToString())
+            for channel, message in (("tf", ros2.frame_transforms(wall, rec)), ("joint_states", ros2.joint_states(wall, rec)),
+                                     ("pose", ros2.pose(wall, rec)), ("wrench", ros2.wrench(wall, rec)),
+                                     ("haptics", ros2.haptics(wall, rec, 2 * self.display_ns))):  # fmt: skip
+                self._put(channel, t_ns, ros2.serialize(message))
         self._display_slot = int(slot[-1])
 
     def _fault_edges(self, batch: np.ndarray) -> None:

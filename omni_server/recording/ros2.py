@@ -1,0 +1,142 @@
+"""The recording's display channels as ROS 2 messages, built and serialized to CDR with the
+rosbags Humble type store, so that a recording is a ROS 2 bag (MCAP profile ``ros2``): Foxglove
+draws it natively and ``ros2 bag play`` publishes it.
+
+Frames: ``base`` is the device frame of the paper (m); ``tip`` and ``proxy`` hang from it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from rosbags.typesys import Stores, get_typestore
+
+STORE = get_typestore(Stores.ROS2_HUMBLE)
+T = STORE.types
+
+BASE = "base"
+#: As the ROS Omni drivers name them: the three arm joints, then the stylus gimbal.
+JOINTS = ("waist", "shoulder", "elbow", "yaw", "pitch", "roll")
+#: Force arrow length per newton (m/N): the 3.3 N limit draws 33 mm.
+ARROW_M_PER_N = 0.01
+PROXY_DIAMETER = 0.004  # m
+LEVELS = {"debug": 10, "info": 20, "warning": 30, "error": 40}  # rcl_interfaces/msg/Log
+
+#: Channel -> (topic, or a suffix under /<device>/, ROS 2 type).
+CHANNELS = {
+    "tf": ("/tf", "tf2_msgs/msg/TFMessage"),
+    "joint_states": ("joint_states", "sensor_msgs/msg/JointState"),
+    "pose": ("pose", "geometry_msgs/msg/PoseStamped"),
+    "wrench": ("wrench", "geometry_msgs/msg/WrenchStamped"),
+    "haptics": ("haptics", "visualization_msgs/msg/MarkerArray"),
+    "scene": ("scene", "visualization_msgs/msg/MarkerArray"),
+    "log": ("/rosout", "rcl_interfaces/msg/Log"),
+}
+
+
+def topic(channel: str, device: str) -> str:
+    name = CHANNELS[channel][0]
+    return name if name.startswith("/") else f"/{device}/{name}"
+
+
+def schema(typename: str) -> bytes:
+    """The message definition, its dependencies after it, as ROS 2 tools write them."""
+    return STORE.generate_msgdef(typename, ros_version=2)[0].encode()
+
+
+def serialize(msg) -> bytes:
+    return bytes(STORE.serialize_cdr(msg, msg.__msgtype__))
+
+
+def _time(t_ns: int):
+    return T["builtin_interfaces/msg/Time"](sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+
+
+def _header(t_ns: int, frame: str = BASE):
+    return T["std_msgs/msg/Header"](stamp=_time(t_ns), frame_id=frame)
+
+
+def _vector(v, kind: str = "Vector3"):
+    return T[f"geometry_msgs/msg/{kind}"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _quaternion(wxyz=(1.0, 0.0, 0.0, 0.0)):
+    w, x, y, z = (float(c) for c in wxyz)
+    return T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
+
+
+def _orientation(rec):
+    """The stylus orientation where the driver measures it, else none (identity)."""
+    q = np.asarray(rec["orientation"], dtype=float)
+    return _quaternion(q) if np.isfinite(q).all() else _quaternion()
+
+
+def frame_transforms(t_ns: int, rec):
+    """``base`` -> ``tip`` (with the stylus orientation) and ``base`` -> ``proxy`` at one tick."""
+    transforms = [T["geometry_msgs/msg/TransformStamped"](header=_header(t_ns), child_frame_id=child,
+                                                         transform=T["geometry_msgs/msg/Transform"](translation=_vector(rec[field]), rotation=rotation))
+                  for child, field, rotation in (("tip", "x", _orientation(rec)), ("proxy", "proxy", _quaternion()))]  # fmt: skip
+    return T["tf2_msgs/msg/TFMessage"](transforms=transforms)
+
+
+def joint_states(t_ns: int, rec):
+    """The six joints: rad, rad/s and N m for the arm; the gimbal's angles where measured (NaN
+    otherwise), its rates and efforts unknown (NaN)."""
+    nan3 = np.full(3, np.nan)
+    return T["sensor_msgs/msg/JointState"](header=_header(t_ns, ""), name=list(JOINTS),
+                                           position=np.concatenate([rec["q"], rec["gimbal"]]).astype(float),
+                                           velocity=np.concatenate([rec["qdot"], nan3]), effort=np.concatenate([rec["tau"], nan3]))  # fmt: skip
+
+
+def pose(t_ns: int, rec):
+    return T["geometry_msgs/msg/PoseStamped"](header=_header(t_ns), pose=T["geometry_msgs/msg/Pose"](
+        position=_vector(rec["x"], "Point"), orientation=_orientation(rec)))  # fmt: skip
+
+
+def wrench(t_ns: int, rec):
+    """The force sent to the device, at the tip (the OMNI renders no torque)."""
+    return T["geometry_msgs/msg/WrenchStamped"](header=_header(t_ns, "tip"), wrench=T["geometry_msgs/msg/Wrench"](
+        force=_vector(rec["force"]), torque=_vector((0.0, 0.0, 0.0))))  # fmt: skip
+
+
+def _marker(t_ns: int, ns: str, kind: int, *, points=(), position=(0.0, 0.0, 0.0), scale=(1.0, 1.0, 1.0), color=(1.0, 1.0, 1.0, 1.0),
+            lifetime_ns: int = 0, action: int = 0, ident: int = 0):  # fmt: skip
+    M = T["visualization_msgs/msg/Marker"]
+    return M(header=_header(t_ns), ns=ns, id=ident, type=kind, action=action,
+             pose=T["geometry_msgs/msg/Pose"](position=_vector(position, "Point"), orientation=_quaternion()),
+             scale=_vector(scale), color=T["std_msgs/msg/ColorRGBA"](*map(float, color)),
+             lifetime=T["builtin_interfaces/msg/Duration"](sec=lifetime_ns // 1_000_000_000, nanosec=lifetime_ns % 1_000_000_000),
+             frame_locked=False, points=[_vector(p, "Point") for p in points], colors=[], texture_resource="",
+             texture=T["sensor_msgs/msg/CompressedImage"](header=_header(t_ns), format="", data=np.zeros(0, dtype=np.uint8)),
+             uv_coordinates=[], text="", mesh_resource="",
+             mesh_file=T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, dtype=np.uint8)),
+             mesh_use_embedded_materials=False)  # fmt: skip
+
+
+def haptics(t_ns: int, rec, lifetime_ns: int):
+    """The proxy sphere and, when a force is rendered, the force arrow from the tip, each living
+    until the next update."""
+    M = T["visualization_msgs/msg/Marker"]
+    d = PROXY_DIAMETER
+    markers = [_marker(t_ns, "proxy", M.SPHERE, position=rec["proxy"], scale=(d, d, d), color=(0.2, 0.6, 1.0, 1.0), lifetime_ns=lifetime_ns)]
+    force = np.asarray(rec["force"], dtype=float)
+    if np.linalg.norm(force) > 1e-6:
+        tip = np.asarray(rec["x"], dtype=float)
+        markers.append(_marker(t_ns, "force", M.ARROW, points=(tip, tip + force * ARROW_M_PER_N), scale=(0.001, 0.003, 0.01),
+                               color=(1.0, 0.3, 0.1, 1.0), lifetime_ns=lifetime_ns))  # fmt: skip
+    return T["visualization_msgs/msg/MarkerArray"](markers=markers)
+
+
+def scene_meshes(t_ns: int, scene):
+    """Every object of ``scene`` as a triangle list, kept until the next scene replaces them (the
+    array starts by deleting what was there)."""
+    M = T["visualization_msgs/msg/Marker"]
+    markers = [_marker(t_ns, "", M.ARROW, action=M.DELETEALL)]
+    for i, obj in enumerate(scene.objects):
+        v, f = np.asarray(obj.mesh.vertices, dtype=float), np.asarray(obj.mesh.faces, dtype=np.int64)
+        grey = 0.45 + 0.4 * (i % 3) / 2
+        markers.append(_marker(t_ns, f"object/{obj.name}", M.TRIANGLE_LIST, points=v[f].reshape(-1, 3), color=(grey, grey, 0.5, 0.6), ident=i))
+    return T["visualization_msgs/msg/MarkerArray"](markers=markers)
+
+
+def log(t_ns: int, level: str, message: str):
+    return T["rcl_interfaces/msg/Log"](stamp=_time(t_ns), level=LEVELS[level], name="omni_server", msg=message, file="", function="", line=0)
