@@ -173,13 +173,14 @@ def _block(config: Config, seconds: float, out: Path, roaming: bool = False) -> 
     got = np.load(out)
     rate = config.servo.rate_hz
 
-    def steady(t):  # after the start, outside the swap's window
-        return (t >= STARTUP_S * rate) & ((t < swap_tick) | (t >= swap_tick + SWAP_WINDOW_S * rate))
+    def windows(t):  # (in the first STARTUP_S, in the swap's window) for each tick
+        return t < STARTUP_S * rate, (t >= swap_tick) & (t < swap_tick + SWAP_WINDOW_S * rate)
 
     lat, t = got["latency_ns"], got["ticks"]
-    starting, swapping = t < STARTUP_S * rate, (t >= swap_tick) & (t < swap_tick + SWAP_WINDOW_S * rate)
-    return err, {"ticks": summary["ticks"], "received": int(len(t)), "latency_ns": lat[steady(t)],
-                 "joint_states_latency_ns": got["joint_latency_ns"][steady(got["joint_ticks"])],
+    starting, swapping = windows(t)
+    joint_starting, joint_swapping = windows(got["joint_ticks"])
+    return err, {"ticks": summary["ticks"], "received": int(len(t)), "latency_ns": lat[~starting & ~swapping],
+                 "joint_states_latency_ns": got["joint_latency_ns"][~joint_starting & ~joint_swapping],
                  "startup_latency_ns": lat[starting], "swap_latency_ns": lat[swapping],
                  "swap_window_missed": missed_deadlines(err[np.abs(tick - swap_tick) <= 500], server.period_ns)}  # fmt: skip
 

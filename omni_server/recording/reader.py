@@ -14,7 +14,6 @@ from mcap.stream_reader import get_chunk_data_stream
 
 from .. import faults
 from ..errors import OmniError
-from ..servo.record import LE_DTYPE
 from . import columns, ticks
 
 
@@ -68,8 +67,7 @@ def read(path: str | Path):
 def _tick_messages(f, reader, summary, channel: int) -> list[np.ndarray]:
     """The tick channel's records, chunk by chunk in file order (the order written)."""
     if not summary.chunk_indexes:  # an unchunked file (another tool's): message by message
-        data = b"".join(m.data[len(ticks.CDR_LE):] for _, c, m in reader.iter_messages(log_time_order=False) if c.id == channel)
-        return [np.frombuffer(data, dtype=LE_DTYPE).astype(ticks.TICK_DTYPE)]
+        return [ticks.records_of(b"".join(m.data[len(ticks.CDR_LE) :] for _, c, m in reader.iter_messages(log_time_order=False) if c.id == channel))]
     batches = []
     for index in sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset):
         if channel not in index.message_index_offsets:

@@ -47,8 +47,10 @@ def serialize(msg) -> bytes:
     return bytes(STORE.serialize_cdr(msg, msg.__msgtype__))
 
 
-def _time(t_ns: int):
-    return T["builtin_interfaces/msg/Time"](sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+def _time(t_ns: int, kind: str = "Time"):
+    """A builtin_interfaces Time (or Duration) of ``t_ns``."""
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    return T[f"builtin_interfaces/msg/{kind}"](sec=sec, nanosec=nanosec)
 
 
 def _header(t_ns: int, frame: str = BASE):
@@ -104,7 +106,7 @@ def _marker(t_ns: int, ns: str, kind: int, *, points=(), position=(0.0, 0.0, 0.0
     return M(header=_header(t_ns), ns=ns, id=ident, type=kind, action=action,
              pose=T["geometry_msgs/msg/Pose"](position=_vector(position, "Point"), orientation=_quaternion()),
              scale=_vector(scale), color=T["std_msgs/msg/ColorRGBA"](*map(float, color)),
-             lifetime=T["builtin_interfaces/msg/Duration"](sec=lifetime_ns // 1_000_000_000, nanosec=lifetime_ns % 1_000_000_000),
+             lifetime=_time(lifetime_ns, "Duration"),
              frame_locked=False, points=[_vector(p, "Point") for p in points], colors=[], texture_resource="",
              texture=T["sensor_msgs/msg/CompressedImage"](header=_header(t_ns), format="", data=np.zeros(0, dtype=np.uint8)),
              uv_coordinates=[], text="", mesh_resource="",

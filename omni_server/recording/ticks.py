@@ -60,10 +60,15 @@ def _scan(buf, channel, out):
     return n
 
 
+def records_of(bodies) -> np.ndarray:
+    """Tick records from the messages' bodies after their CDR headers, back to back."""
+    return np.frombuffer(bodies, dtype=LE_DTYPE).astype(TICK_DTYPE, copy=False)
+
+
 def scan_chunk(records: bytes, channel: int) -> np.ndarray:
     """The tick records that a chunk's decompressed ``records`` hold on ``channel`` (an MCAP
     channel id), in the order written."""
     buf = np.frombuffer(records, dtype=np.uint8)
     out = np.empty((len(buf) // (9 + MESSAGE_HEAD + MESSAGE_BYTES) + 1) * TICK_DTYPE.itemsize, dtype=np.uint8)
     n = _scan(buf, channel, out)
-    return out[: n * TICK_DTYPE.itemsize].view(LE_DTYPE).astype(TICK_DTYPE, copy=False)
+    return records_of(out[: n * TICK_DTYPE.itemsize])

@@ -155,7 +155,7 @@ def write_records(path, records: np.ndarray, metadata: dict, scene, note: str) -
     t0 = int(records["t_ns"][0]) if len(records) else 0
     writer.scene(t0, scene)
     writer.log(t0, "info", note)
-    for i in range(0, len(records), 1000):
+    for i in range(0, len(records), 1000):  # an hour's messages at once would take gigabytes
         writer.write_ticks(records[i : i + 1000])
     writer.finish()
     return writer.ticks
