@@ -2,6 +2,7 @@
 and a recording that can fail without harming the servo. Each test attacks the real thing: the
 CLI as a subprocess, a stuck zenoh subscriber in another process, a full disk."""
 
+import signal
 import subprocess
 import sys
 import textwrap
@@ -20,7 +21,7 @@ from omni_server.server import Server
 from omni_server.servo.loop import CT
 from omni_server.transport.bridge import ZenohBridge
 
-from .conftest import ROOT, run_cli
+from .conftest import ROOT, cli_command, run_cli
 from .test_servo import Collect
 from .test_zenoh import endpoint, free_port
 
@@ -210,6 +211,51 @@ def test_the_statistics_hold_a_day_of_ticks_in_fixed_memory_and_agree_with_numpy
     from omni_server.servo.clock import missed_deadlines
 
     assert s["missed_deadlines"] == missed_deadlines(every["period_error_ns"], 1_000_000) > 0
+
+
+LEAVING_CLIENTS = textwrap.dedent(
+    """
+    import sys, zenoh
+    # Plain zenoh peers, shared memory on as zenoh's defaults have it: each sends four 200 kB
+    # commands, gets its answers and leaves.
+    for _ in range(16):
+        c = zenoh.Config()
+        c.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(c) as s:
+            for key in ("info", "cmd/params", "cmd/scene", "force_feedback"):
+                assert list(s.get("omni/omni0/" + key, payload=bytes(200_000), timeout=10))
+    """
+)
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+def test_clients_that_send_commands_and_leave_cost_the_server_no_memory():
+    # Such clients cost the server for good while its session mapped their
+    # shared-memory pools: 55 MB for these 16 (12 MB a client with 50 kB commands).
+    port = free_port()
+    proc = subprocess.Popen(cli_command("run", "--duration", "120", "--set", f'zenoh.listen=["{endpoint(port)}"]'),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while not proc.stdout.readline().startswith("first tick"):
+            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
+        time.sleep(2.0)
+        before = rss_mb(proc.pid)
+        clients = subprocess.run([sys.executable, "-c", LEAVING_CLIENTS, endpoint(port)], capture_output=True, text=True, timeout=120)
+        assert clients.returncode == 0, clients.stderr
+        time.sleep(1.0)
+        grown = rss_mb(proc.pid) - before
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert grown < 20.0, f"the server grew {grown:.1f} MB"
 
 
 # --- 5-8. bad input: bounded parsing, limits on accepted values, no race, clear messages ----------

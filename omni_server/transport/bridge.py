@@ -33,7 +33,10 @@ TOPICS = ("state", "joint_states", "pose", "button", "contact", "stats", "alive"
 
 def session_config(zc: ZenohConfig, *, listen: bool) -> zenoh.Config:
     """The zenoh config: the json5 file if one is given (a client's ``connect`` endpoints, when
-    given, replace the file's), else the loopback-only defaults."""
+    given, replace the file's), else the loopback-only defaults. Either way without shared memory:
+    zenoh copies any message over 3 kB from a local peer into a 16 MB pool of the peer's, which
+    the server mapped and kept after the peer left (a client that sent four 50 kB commands and
+    quit cost the server 12 MB for good), and which an untrusted peer could rewrite under it."""
     if zc.config_file:
         try:
             conf = zenoh.Config.from_file(zc.config_file)
@@ -41,12 +44,13 @@ def session_config(zc: ZenohConfig, *, listen: bool) -> zenoh.Config:
             raise ConfigError(zc.config_file, "zenoh.config_file", f"not a usable zenoh json5 file: {zenoh_reason(e)}") from None
         if not listen and zc.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
-        return conf
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(zc.mode))
-    conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen) if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(zc.mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen) if listen else []))
+        conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
