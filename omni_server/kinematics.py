@@ -516,3 +516,14 @@ def inverse(x, arm: Arm = OMNI):
         return Q[0]
     return Q, status == IK_OK
 
+
+
+def arm_points(q, arm: Arm = OMNI) -> np.ndarray:
+    """The arm's joints as eq. 2 builds the tip from them, for drawing: q (3,) rad -> (4, 3) m,
+    the foot of the turret (L3 below the shoulder), the shoulder, the elbow (the upper arm's
+    L1 from the shoulder) and the tip (the forearm's L2 from the elbow)."""
+    t1, t2, _ = np.asarray(q, dtype=np.float64)
+    s1, c1, s2, c2 = np.sin(t1), np.cos(t1), np.sin(t2), np.cos(t2)
+    shoulder = np.array([0.0, arm.L3, -arm.L4])
+    elbow = shoulder + arm.L1 * np.array([-s1 * c2, s2, c1 * c2])
+    return np.stack([shoulder - [0.0, arm.L3, 0.0], shoulder, elbow, forward(q, arm)])

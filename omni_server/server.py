@@ -8,7 +8,6 @@ driver closes.
 
 from __future__ import annotations
 
-import collections
 import os
 import threading
 import time
@@ -22,6 +21,7 @@ from . import kinematics as kin
 from .config import Config
 from .drivers import driver_class
 from .errors import ComponentError, OmniError, SceneError, describe
+from .notes import Notes
 from .rendering.safety import SP
 from .scene import SceneLimits, load_scene
 from .servo import clock, scheduling
@@ -84,10 +84,7 @@ class Server:
         self.ticks = 0
         self.attachments: list = []  # things with start() and close(), e.g. the zenoh bridge
         self.warnings: list[str] = []
-        # Notes for the recording's log (commands, refusals): (t_ns, kind, level, text, data), kept
-        # only while a recorder takes them (``noting``): a scene note holds its scene.
-        self.events: collections.deque = collections.deque(maxlen=4096)
-        self.noting = False
+        self.notes = Notes()  # commands and refusals, for a recording's log and a live view's
         self._commands = threading.Lock()  # scene loads and parameter changes, one at a time
         self.loop_error: BaseException | None = None
         self.failed: OmniError | None = None  # the failure that stopped the run, if one did
@@ -310,9 +307,8 @@ class Server:
     # -- commands (from any thread) -----------------------------------------------------------
 
     def note(self, kind: str, level: str, text: str, data: dict | None = None) -> None:
-        """Something for the recording's log (``level``: info, warning or error)."""
-        if self.noting:
-            self.events.append((clock.python_monotonic_ns(), kind, level, text, data))
+        """Something for the logs of the recording and the live view (``level``: info, warning or error)."""
+        self.notes.post(kind, level, text, data)
 
     def apply_force(self, force, ttl: float) -> None:
         """Add ``force`` (3,) N to the rendered force for ``ttl`` s; the safety kernel still clamps."""

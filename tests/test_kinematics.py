@@ -252,3 +252,14 @@ def test_geometry_is_a_parameter():
     np.testing.assert_allclose(kin.forward(np.zeros(3), long_arm), [0.0, 0.025 - 0.1, -0.035], atol=1e-15)
     q = np.array([0.1, 0.5, 0.9])
     np.testing.assert_allclose(kin.forward(kin.inverse(kin.forward(q, long_arm), long_arm), long_arm), kin.forward(q, long_arm), atol=1e-12)
+
+
+@settings(deadline=None)  # the first call compiles forward
+@given(admissible_q)
+def test_the_drawn_arm_has_the_papers_links_and_ends_at_the_tip(q):
+    foot, shoulder, elbow, tip = kin.arm_points(q)
+    assert np.allclose(shoulder - foot, [0.0, L3, 0.0]) and np.allclose(shoulder, [0.0, L3, -L4])
+    assert np.linalg.norm(elbow - shoulder) == pytest.approx(L1) and np.linalg.norm(tip - elbow) == pytest.approx(L2)
+    assert np.allclose(tip, fk_reference(q), atol=1e-12)
+    # The elbow is where eq. 2 puts the tip of an arm with no forearm.
+    assert np.allclose(elbow, kin.forward(q, kin.Arm(L1, 0.0, L3, A)), atol=1e-12)

@@ -205,6 +205,13 @@ def test_rosbags_reads_the_recording_as_a_ros2_bag_and_every_message_matches_the
     assert len(scenes) == 2, "the starting scene and the one loaded"
     assert scenes[1].markers[0].action == 3 and [m.ns for m in scenes[1].markers[1:]] == ["object/wall"], "DELETEALL, then the wall"
     assert all(len(m.points) % 3 == 0 and m.type == 11 for s in scenes for m in s.markers[1:]), "triangle lists"
+    for (_, _, haptics), (_, _, js) in zip(seen["/omni0/haptics"], seen["/omni0/joint_states"]):
+        rec, markers = by_time[stamp(js.header)], {m.ns: m for m in haptics.markers}
+        arm = np.array([[p.x, p.y, p.z] for p in markers["arm"].points])
+        assert markers["arm"].type == 4 and len(arm) == 5, "a line through turret, shoulder, elbow, tip and stylus"
+        assert np.allclose(arm[3], rec["x"], atol=1e-12) and np.allclose(np.linalg.norm(np.diff(arm, axis=0), axis=1)[1:3], 0.135)
+        p = markers["tip"].pose.position
+        assert [p.x, p.y, p.z] == rec["x"].tolist()
     arrows = [m for _, _, a in seen["/omni0/haptics"] for m in a.markers if m.ns == "force"]
     assert arrows and all(m.type == 0 and len(m.points) == 2 for m in arrows), "a force arrow from the tip while in contact"
     logs = [m.msg for _, _, m in seen["/rosout"]]

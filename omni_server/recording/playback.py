@@ -7,7 +7,6 @@ the bridge's replay flag marks every message, and commands are refused (remote c
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import time
 from pathlib import Path
@@ -16,8 +15,8 @@ import numpy as np
 
 from ..config import ZenohConfig
 from ..errors import ComponentError
+from ..notes import Notes
 from ..servo.params import hold_to_limits, limits_in_force, servo_arrays
-from ..servo.clock import python_monotonic_ns
 from .reader import RecordingError, read
 from .resim import recorded_config, recorded_driver, recorded_scene
 
@@ -50,7 +49,7 @@ class Playback:
         if not keep.any():
             raise RecordingError(path, f"no ticks between --from {t_from} and --to {t_to} (the recording lasts {t[-1]:.3f} s)")
         self.records = records[keep]
-        self.events: collections.deque = collections.deque(maxlen=64)
+        self.notes = Notes()
         self.dropped_records = 0
         self.published = 0
 
@@ -68,7 +67,7 @@ class Playback:
         raise ComponentError("replay", "a replay takes no commands")
 
     def note(self, kind: str, level: str, text: str, data: dict | None = None) -> None:
-        self.events.append((python_monotonic_ns(), kind, level, text, data))
+        self.notes.post(kind, level, text, data)
 
     def play(self, sink, should_stop=lambda: False) -> int:
         """Hand the records to ``sink`` in batches, each when its time comes; returns how many."""

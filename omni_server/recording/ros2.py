@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
+from .. import kinematics
+
 STORE = get_typestore(Stores.ROS2_HUMBLE)
 T = STORE.types
 
@@ -19,6 +21,10 @@ JOINTS = ("waist", "shoulder", "elbow", "yaw", "pitch", "roll")
 #: Force arrow length per newton (m/N): the 3.3 N limit draws 33 mm.
 ARROW_M_PER_N = 0.01
 PROXY_DIAMETER = 0.004  # m
+TIP_DIAMETER = 0.003  # m
+#: The stylus as drawn (m): a drawing length, not the pen's.
+STYLUS_M = 0.1
+LINK_WIDTH = 0.006  # m
 LEVELS = {"debug": 10, "info": 20, "warning": 30, "error": 40}  # rcl_interfaces/msg/Log
 
 #: Channel -> (topic, or a suffix under /<device>/, ROS 2 type).
@@ -114,12 +120,27 @@ def _marker(t_ns: int, ns: str, kind: int, *, points=(), position=(0.0, 0.0, 0.0
              mesh_use_embedded_materials=False)  # fmt: skip
 
 
-def haptics(t_ns: int, rec, lifetime_ns: int):
-    """The proxy sphere and, when a force is rendered, the force arrow from the tip, each living
-    until the next update."""
+def arm_outline(rec, arm: kinematics.Arm) -> np.ndarray:
+    """(5, 3) m: the arm's joints (``kinematics.arm_points``: turret foot, shoulder, elbow, tip)
+    and the stylus's end, along its measured axis (the orientation's z) or else the forearm's."""
+    points = kinematics.arm_points(rec["q"], arm)
+    w, x, y, z = np.asarray(rec["orientation"], dtype=float)
+    if np.isfinite([w, x, y, z]).all():
+        axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+    else:
+        axis = points[3] - points[2]
+    return np.vstack([points, points[3] + STYLUS_M * axis / np.linalg.norm(axis)])
+
+
+def haptics(t_ns: int, rec, lifetime_ns: int, arm: kinematics.Arm):
+    """The arm and stylus, the tip and proxy spheres and, when a force is rendered, the force
+    arrow from the tip, each living until the next update."""
     M = T["visualization_msgs/msg/Marker"]
-    d = PROXY_DIAMETER
-    markers = [_marker(t_ns, "proxy", M.SPHERE, position=rec["proxy"], scale=(d, d, d), color=(0.2, 0.6, 1.0, 1.0), lifetime_ns=lifetime_ns)]
+    d, e = PROXY_DIAMETER, TIP_DIAMETER
+    markers = [_marker(t_ns, "arm", M.LINE_STRIP, points=arm_outline(rec, arm), scale=(LINK_WIDTH, 0.0, 0.0), color=(0.75, 0.75, 0.8, 1.0),
+                       lifetime_ns=lifetime_ns),
+               _marker(t_ns, "tip", M.SPHERE, position=rec["x"], scale=(e, e, e), color=(1.0, 0.85, 0.2, 1.0), lifetime_ns=lifetime_ns),
+               _marker(t_ns, "proxy", M.SPHERE, position=rec["proxy"], scale=(d, d, d), color=(0.2, 0.6, 1.0, 1.0), lifetime_ns=lifetime_ns)]  # fmt: skip
     force = np.asarray(rec["force"], dtype=float)
     if np.linalg.norm(force) > 1e-6:
         tip = np.asarray(rec["x"], dtype=float)

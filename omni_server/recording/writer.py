@@ -23,31 +23,30 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from .. import __version__, faults
+from .. import __version__
 from ..errors import describe
+from ..kinematics import Arm
+from ..notes import Throttle
 from ..servo.clock import python_monotonic_ns
 from ..servo.scheduling import yield_to_servo
 from ..servo.loop import CT, EXIT_MAX_TICKS, EXIT_STOP
 from . import ros2, ticks
+from .display import DISPLAY_HZ, Display
 
 #: Uncompressed bytes per chunk: about 0.6 s of ticks at 1 kHz, with the display channels.
 CHUNK_BYTES = 256 * 1024
-DISPLAY_HZ = 60.0
-#: Flags logged when they rise and when they clear: the ones that zero the force, and shutdown.
-LOGGED_FAULTS = faults.ZEROING | faults.SHUTDOWN
-#: A command kind (e.g. a stream of remote forces) is logged at most this often (s).
-NOTE_INTERVAL = 0.25
 
 
 class RecordingWriter:
     """Writes one recording. ``clock_offset_ns`` turns the loop's CLOCK_MONOTONIC stamps into the
-    wall-clock log times Foxglove shows."""
+    wall-clock log times Foxglove shows; ``arm`` is the device's, drawn on the display channels."""
 
-    def __init__(self, path: str | Path, device: str, metadata: dict[str, dict[str, str]], clock_offset_ns: int,
+    def __init__(self, path: str | Path, device: str, metadata: dict[str, dict[str, str]], clock_offset_ns: int, arm: Arm,
                  display_hz: float = DISPLAY_HZ):  # fmt: skip
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.offset, self.display_ns = int(clock_offset_ns), int(round(1e9 / display_hz))
+        self.offset = int(clock_offset_ns)
+        self.display = Display(arm, clock_offset_ns, display_hz)
         self.ticks = 0
         self._file = open(self.path, "wb")
         self._mcap = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
@@ -62,9 +61,6 @@ class RecordingWriter:
         self._sequence = dict.fromkeys(self._channels, 0)
         for name, data in metadata.items():
             self._mcap.add_metadata(name, data)
-        self._display_slot: int | None = None
-        self._t0: int | None = None
-        self._flags = 0
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._mcap.add_metadata(name, data)
@@ -75,10 +71,10 @@ class RecordingWriter:
         self._sequence[channel] += 1
 
     def log(self, t_ns: int, level: str, message: str) -> None:
-        self._put("log", t_ns, ros2.serialize(ros2.log(t_ns + self.offset, level, message)))
+        self._put(*self.display.log(t_ns, level, message))
 
     def scene(self, t_ns: int, scene) -> None:
-        self._put("scene", t_ns, ros2.serialize(ros2.scene_meshes(t_ns + self.offset, scene)))
+        self._put(*self.display.scene(t_ns, scene))
 
     def write_ticks(self, batch: np.ndarray) -> None:
         """Records in tick order, each a message at its tick's time; the display channels and
@@ -86,44 +82,8 @@ class RecordingWriter:
         for t_ns, data in zip(batch["t_ns"].tolist(), ticks.payloads(batch)):
             self._put("ticks", t_ns, data)
         self.ticks += len(batch)
-        if len(batch):
-            self._display(batch)
-            self._fault_edges(batch)
-
-    def _display(self, batch: np.ndarray) -> None:
-        """The display channels, at the first tick of each display period."""
-        t = batch["t_ns"].astype(np.int64)
-        if self._t0 is None:
-            self._t0 = int(t[0])
-        slot = (t - self._t0) // self.display_ns
-        previous = np.concatenate([[-1 if self._display_slot is None else self._display_slot], slot[:-1]])
-        for i in np.flatnonzero(slot != previous):
-            rec, t_ns = batch[i], int(t[i])
-            wall = t_ns + self.offset
-            for channel, message in (("tf", ros2.frame_transforms(wall, rec)), ("joint_states", ros2.joint_states(wall, rec)),
-                                     ("pose", ros2.pose(wall, rec)), ("wrench", ros2.wrench(wall, rec)),
-                                     ("haptics", ros2.haptics(wall, rec, 2 * self.display_ns))):  # fmt: skip
-                self._put(channel, t_ns, ros2.serialize(message))
-        self._display_slot = int(slot[-1])
-
-    def _fault_edges(self, batch: np.ndarray) -> None:
-        """A warning when a logged fault rises, a note when it clears."""
-        bits = batch["flags"].astype(np.int64) & LOGGED_FAULTS
-        previous = np.concatenate([[self._flags], bits[:-1]])
-        for bit, name in faults.NAMES.items():
-            if not bit & LOGGED_FAULTS:
-                continue
-            rising = np.flatnonzero(bits & bit & ~previous)
-            falling = np.flatnonzero(previous & bit & ~bits)
-            if len(rising):
-                i = rising[0]
-                more = f" ({len(rising)} times in {len(batch)} ticks)" if len(rising) > 1 else ""
-                level = "info" if bit == faults.SHUTDOWN else "warning"
-                self.log(int(batch["t_ns"][i]), level, f"{name} at tick {int(batch['tick'][i])}: force to zero{more}")
-            if len(falling) and not bits[-1] & bit:
-                i = falling[-1]
-                self.log(int(batch["t_ns"][i]), "info", f"{name} cleared at tick {int(batch['tick'][i])}")
-        self._flags = int(bits[-1])
+        for message in self.display.messages(batch):
+            self._put(*message)
 
     def flush(self) -> None:
         """Hand what is written to the OS: a killed process then loses only the open chunk."""
@@ -151,7 +111,8 @@ def write_records(path, records: np.ndarray, metadata: dict, scene, note: str) -
     """A whole recording from tick records already in hand (a re-simulation's); returns its ticks."""
     config = json.loads(metadata["config"]["json"])
     offset = int(metadata["omni_server"].get("clock_offset_ns", 0))
-    writer = RecordingWriter(path, config["zenoh"]["device"], metadata, offset)
+    arm = Arm(*(config["device"][k] for k in ("L1", "L2", "L3", "A")))
+    writer = RecordingWriter(path, config["zenoh"]["device"], metadata, offset, arm)
     t0 = int(records["t_ns"][0]) if len(records) else 0
     writer.scene(t0, scene)
     writer.log(t0, "info", note)
@@ -177,7 +138,8 @@ class Recorder:
         self.writer: RecordingWriter | None = None  # opened at start, when the device is open
         self.error: BaseException | None = None
         self._changes = {"scene": 0, "params": 0}
-        self._noted: dict[str, tuple[float, int]] = {}  # kind -> (last logged, suppressed since)
+        self._notes = None  # the server's notes for this recording, from start
+        self._throttle = Throttle()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="omni-recorder", daemon=True)
 
@@ -189,11 +151,11 @@ class Recorder:
         s = self.server
         offset = time.time_ns() - python_monotonic_ns()
         metadata = run_metadata(s.config, s.scene, s.driver.describe(), s.start_tip, offset)
-        self.writer = RecordingWriter(self.path, s.config.zenoh.device, metadata, offset)
+        self.writer = RecordingWriter(self.path, s.config.zenoh.device, metadata, offset, s.config.device.arm)
         now = python_monotonic_ns()
         self.writer.scene(now, s.scene)
         self.writer.log(now, "info", f"started: scene {s.scene.name!r}, driver {s.driver.name}, {1e9 / s.period_ns:g} Hz")
-        s.noting = True
+        self._notes = s.notes.reader()
         self._thread.start()
 
     def close(self) -> None:
@@ -224,13 +186,12 @@ class Recorder:
                 time.sleep(0.02)
         except Exception as e:  # reported in the status line and the summary; the servo runs on
             self.error = e
-            self.server.noting = False
+            self.server.notes.leave(self._notes)
 
     def _step(self) -> None:
         self.writer.write_ticks(self.reader.drain())
-        events = self.server.events
-        while events:
-            self._note(*events.popleft())
+        while self._notes:
+            self._note(*self._notes.popleft())
         self.writer.flush()
 
     def _change(self, kind: str, data: dict) -> None:
@@ -245,10 +206,5 @@ class Recorder:
             scene = data["scene"]
             self._change("scene", {"name": scene.name, "source": scene.source, "toml": scene.text})
             self.writer.scene(t_ns, scene)
-        last, suppressed = self._noted.get(kind, (-np.inf, 0))
-        if (t_ns - last) * 1e-9 < NOTE_INTERVAL:
-            self._noted[kind] = (last, suppressed + 1)
-            return
-        more = f" (and {suppressed} more since the last note)" if suppressed else ""
-        self.writer.log(t_ns, level, text + more)
-        self._noted[kind] = (t_ns, 0)
+        if (line := self._throttle.text(t_ns, kind, text)) is not None:
+            self.writer.log(t_ns, level, line)

@@ -11,7 +11,8 @@ import numpy as np
 class BridgeHost(Protocol):
     """The bridge publishes the host's ticks and answers for it: ``config`` (config.Config),
     ``scene`` (scene.Scene), ``limits`` (the limits in force, SI), ``safety`` (the loop's safety
-    parameters, for the force limit in force), ``period_ns`` and ``dropped_records``. Commands
+    parameters, for the force limit in force), ``period_ns``, ``dropped_records`` and ``notes``
+    (notes.Notes, what ``note`` posts). Commands
     raise an ``OmniError`` (or wire.WireError) to refuse."""
 
     config: object
@@ -19,6 +20,7 @@ class BridgeHost(Protocol):
     limits: dict
     safety: np.ndarray
     period_ns: int
+    notes: object
 
     @property
     def dropped_records(self) -> int: ...
