@@ -126,6 +126,8 @@ def _cmd_run(config: Config, args) -> int:
         from .transport.bridge import open_bridge
 
         server.attach(open_bridge(server, config.zenoh))
+    if config.foxglove.enabled:
+        server.attach(_view(server, config), interval_s=1.0 / config.foxglove.display_hz)
     recorder = None
     if args.record is not None:
         from .recording.writer import Recorder
@@ -149,11 +151,34 @@ def _cmd_run(config: Config, args) -> int:
 
 
 def _run_overrides(args) -> list[str]:
-    """The run command's shorthands, as --set overrides (they win over --set)."""
+    """The shorthands of run and replay, as --set overrides (they win over --set)."""
+    out = _foxglove_overrides(args.foxglove) if getattr(args, "foxglove", None) is not None else []
     if args.command != "run":
-        return []
+        return out
     pairs = {"scene": "scene.path", "driver": "driver.kind", "script": "driver.sim.script", "operator": "driver.sim.operator", "rate": "servo.rate_hz"}
-    return [f"{key}={json.dumps(getattr(args, name))}" for name, key in pairs.items() if getattr(args, name, None) is not None]
+    return out + [f"{key}={json.dumps(getattr(args, name))}" for name, key in pairs.items() if getattr(args, name, None) is not None]
+
+
+def _foxglove_overrides(address: str) -> list[str]:
+    """``--foxglove [HOST:]PORT`` -> overrides of [foxglove] (what is left out keeps its setting)."""
+    host, sep, port = address.rpartition(":")
+    out = ["foxglove.enabled=true"]
+    if sep and host:
+        out.append(f"foxglove.host={json.dumps(host.strip('[]'))}")
+    if port:
+        if not port.isdigit():
+            raise ConfigError("--foxglove", "foxglove.port", f"expected [HOST:]PORT, got {address!r}")
+        out.append(f"foxglove.port={port}")
+    return out
+
+
+def _view(host, config: Config):
+    """The live Foxglove view of ``host``, said on stdout with its address (the port may be 0: any free one)."""
+    from .transport.foxglove import FoxgloveView
+
+    view = FoxgloveView(host, config.foxglove)
+    print(f"foxglove view on ws://{config.foxglove.host}:{view.port}", flush=True)
+    return view
 
 
 def _client(config: Config, args):
@@ -264,19 +289,23 @@ def _cmd_replay(config: Config, args) -> int:
     from .transport.bridge import open_bridge
 
     playback = Playback(args.file, config.zenoh, speed=args.speed or 1.0, t_from=args.t_from, t_to=args.t_to)
-    bridge = open_bridge(playback, config.zenoh, replay=True)
+    sinks = [open_bridge(playback, config.zenoh, replay=True)] if config.zenoh.enabled or not config.foxglove.enabled else []
+    if config.foxglove.enabled:
+        sinks.append(_view(playback, config))
     stop: list[int] = []
     previous = {s: signal.signal(s, lambda signum, frame: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     passes = 0
-    bridge.start()
+    for sink in sinks:
+        sink.start()
     try:
         while not stop:
-            playback.play(bridge, lambda: bool(stop))
+            playback.play(lambda batch: [sink(batch) for sink in sinks], lambda: bool(stop))
             passes += 1
             if not args.loop:
                 break
     finally:
-        bridge.close()
+        for sink in sinks:
+            sink.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     print(json.dumps({"file": args.file, "published": playback.published, "passes": passes, "speed": playback.speed}))
@@ -337,6 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--rate", type=float, help="servo rate in Hz, 500 to 4000 (sets servo.rate_hz)")
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
     run.add_argument("--record", nargs="?", const="", metavar="PATH", help="record every tick to MCAP (default path: [recording] directory)")
+    run.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
+                     help="serve the live view to Foxglove (default: [foxglove], ws://127.0.0.1:8765)")  # fmt: skip
     run.set_defaults(handler=_cmd_run)
 
     def client_command(name, help_text, handler):
@@ -373,6 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--resimulate", action="store_true", help="feed the recorded joint angles through the servo kernel again")
     rp.add_argument("--scene", help="with --resimulate: use this scene TOML instead of the recorded one")
     rp.add_argument("--record", metavar="OUT", help="with --resimulate: record the re-simulated ticks to OUT")
+    rp.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
+                    help="serve the replay to Foxglove too (default: [foxglove], ws://127.0.0.1:8765)")  # fmt: skip
     rp.set_defaults(handler=_cmd_replay)
 
     rc = commands.add_parser("recover", help="rewrite a truncated recording (the recorder was killed) into a valid one")

@@ -190,6 +190,17 @@ class RecordingConfig:
 
 
 @dataclass(frozen=True)
+class FoxgloveConfig:
+    """``[foxglove]``: the live view, served to Foxglove over its WebSocket protocol."""
+
+    enabled: bool = setting(False, doc="serve the live view (run --foxglove, replay --foxglove)")
+    host: str = setting("127.0.0.1", doc="address to listen on (beyond loopback, anyone who reaches it watches the device)")
+    port: int = setting(8765, ge=0, le=65535, doc="TCP port (0: any free one, said at start)")
+    tick_hz: float = setting(250.0, gt=0.0, le=4000.0, doc="rate of the tick channel, every tick's fields for plots (Hz)")
+    display_hz: float = setting(60.0, ge=1.0, le=250.0, doc="rate of the 3D view's channels (Hz)")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one attribute per TOML table."""
 
@@ -200,6 +211,7 @@ class Config:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
+    foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ driver closes.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from pathlib import Path
@@ -33,6 +34,8 @@ from .servo.params import hold_to_limits, limits_in_force, material_limits, serv
 from .servo.shared import FB, FEEDBACK, Geometry, GeometryExchange, MeshArena, Ring, Shared
 
 REPO = Path(__file__).resolve().parents[1]
+#: How long a thread may hold the GIL while another waits for it (s), while a server runs.
+GIL_SWITCH_S = 0.0005
 
 
 def resolve(path: str, config_dir: Path | None) -> Path:
@@ -81,10 +84,13 @@ class Server:
         self.stats = Stats(self.period_ns)
         self.edge = Edge(self.ring, self.control, [self.stats, *sinks], interval_s=c.edge_interval_us * 1e-6)
         self._affinity: set[int] | None = None  # the calling thread's, while start() has it off the servo's CPU
+        self._switch_s: float | None = None  # the process's GIL switch interval before start()
         self.ticks = 0
         self.attachments: list = []  # things with start() and close(), e.g. the zenoh bridge
         self.warnings: list[str] = []
         self.notes = Notes()  # commands and refusals, for a recording's log and a live view's
+        # The loop's clock (CLOCK_MONOTONIC) to wall-clock time, as a recording and a view stamp messages.
+        self.clock_offset_ns = time.time_ns() - clock.python_monotonic_ns()
         self._commands = threading.Lock()  # scene loads and parameter changes, one at a time
         self.loop_error: BaseException | None = None
         self.failed: OmniError | None = None  # the failure that stopped the run, if one did
@@ -97,11 +103,11 @@ class Server:
         self.servo_switches: dict[str, float] = {}  # the servo thread's context switches per second
         self._thread = threading.Thread(target=self._loop, name="omni-servo", daemon=True)
 
-    def attach(self, sink_and_service) -> None:
+    def attach(self, sink_and_service, interval_s: float | None = None) -> None:
         """Add a sink that also has start() and close() (a publisher). It gets the ticks on its own
         thread from its own reader of the ring (servo/edge.py ``Feeder``), so however slow it is,
-        it holds up nothing else."""
-        self.attachments.append(Feeder(self.ring, sink_and_service, self.period_ns))
+        it holds up nothing else: each tick as it comes, or what came every ``interval_s``."""
+        self.attachments.append(Feeder(self.ring, sink_and_service, self.period_ns, interval_s))
 
     def add_service(self, service) -> None:
         """Add something with start() and close() that reads the ring on its own (a recorder)."""
@@ -163,6 +169,12 @@ class Server:
             # creating thread's CPU affinity: keep them all off the servo's CPU.
             self._affinity = os.sched_getaffinity(0)
             os.sched_setaffinity(0, set(scheduling.PROCESS_CPUS) - {self.servo_cpu})
+        if self._switch_s is None:
+            # A thread that wants the GIL waits for the holder to let go, by default up to 5 ms: the
+            # zenoh feeder's latency is at stake while the live view or the recorder holds it.
+            # (bench view: the state's p99 beside a served view 1025 -> 787 us, with a viewer 2514 -> 1398 us.)
+            self._switch_s = sys.getswitchinterval()
+            sys.setswitchinterval(GIL_SWITCH_S)
         c = self.config.servo
         if c.lock_memory and (warning := scheduling.lock_memory()):
             self.warnings.append(warning)
@@ -243,6 +255,9 @@ class Server:
         if self._affinity is not None:
             os.sched_setaffinity(0, self._affinity)
             self._affinity = None
+        if self._switch_s is not None:
+            sys.setswitchinterval(self._switch_s)
+            self._switch_s = None
         scheduling.SERVO_CPU[:] = []  # helpers made from now on may use every CPU again
         if self.config.servo.lock_memory:
             scheduling.unlock_memory()

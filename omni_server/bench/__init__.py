@@ -19,6 +19,7 @@ BENCHMARKS = {
     "rendering": "omni_server.bench.rendering",
     "servo": "omni_server.bench.servo",
     "soak": "omni_server.bench.soak",
+    "view": "omni_server.bench.view",
     "zenoh": "omni_server.bench.zenoh",
 }
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from .. import faults
 from .clock import await_count, missed_deadlines, python_monotonic_ns
-from .scheduling import tight_timer, yield_to_servo
+from .scheduling import HELPER_NICENESS, tight_timer, yield_to_servo
 from .histogram import Histogram
 from .loop import CT
 from .record import TICK_DTYPE
@@ -104,13 +104,14 @@ class Feeder:
     due (``due_ns``) and spins, without the GIL, until it lands, at most EARLY_NS past the due
     time; a record later than that is polled for every POLL_S. The sleep's overshoot (tens of
     microseconds, and more on a virtual CPU) is spent before the record is there, not after it,
-    and the thread wakes once a tick."""
+    and the thread wakes once a tick. A service that needs no tick's latency (a viewer) gives
+    ``interval_s`` instead, and is handed what came every interval."""
 
     EARLY_NS = 120_000
     POLL_S = 100e-6
 
-    def __init__(self, ring: Ring, service, period_ns: int):
-        self.service, self.period_ns = service, period_ns
+    def __init__(self, ring: Ring, service, period_ns: int, interval_s: float | None = None):
+        self.service, self.period_ns, self.interval_s = service, period_ns, interval_s
         self.reader = ring.reader(start=0)
         self.component = getattr(service, "component", type(service).__name__)
         self.error: Exception | None = None
@@ -142,14 +143,17 @@ class Feeder:
         return batch
 
     def _run(self) -> None:
-        # Niceness 0, as the scene thread's: a subscriber's latency is this thread's deadline.
-        yield_to_servo(niceness=0)
+        # Niceness 0, as the scene thread's: a subscriber's latency is this thread's deadline. A
+        # service fed at intervals has none, and yields the CPU to those that do.
+        yield_to_servo(niceness=0 if self.interval_s is None else HELPER_NICENESS)
         tight_timer()
         try:
             head, ts = self.reader.ring.head, np.zeros(2, dtype=np.int64)
             while not self._stop.is_set():
                 batch = self._pump()
-                if len(batch):
+                if self.interval_s is not None:
+                    self._stop.wait(self.interval_s)
+                elif len(batch):
                     due = due_ns(batch[-1], self.period_ns)
                     await_count(head, self.reader.cursor, due - self.EARLY_NS, due + self.EARLY_NS, ts)
                 else:

@@ -11,8 +11,8 @@ import numpy as np
 class BridgeHost(Protocol):
     """The bridge publishes the host's ticks and answers for it: ``config`` (config.Config),
     ``scene`` (scene.Scene), ``limits`` (the limits in force, SI), ``safety`` (the loop's safety
-    parameters, for the force limit in force), ``period_ns``, ``dropped_records`` and ``notes``
-    (notes.Notes, what ``note`` posts). Commands
+    parameters, for the force limit in force), ``period_ns``, ``dropped_records``, ``notes``
+    (notes.Notes, what ``note`` posts) and ``clock_offset_ns`` (the ticks' clock to wall-clock time). Commands
     raise an ``OmniError`` (or wire.WireError) to refuse."""
 
     config: object
@@ -21,6 +21,7 @@ class BridgeHost(Protocol):
     safety: np.ndarray
     period_ns: int
     notes: object
+    clock_offset_ns: int
 
     @property
     def dropped_records(self) -> int: ...

@@ -1,0 +1,147 @@
+"""``omni-server bench view``: what the live Foxglove view costs, in alternating blocks of one run.
+
+Four kinds of block, each a server with its zenoh bridge and a zenoh subscriber in another
+process timing the state (as ``bench zenoh``):
+- ``none``: no view;
+- ``served``: the view, and nobody watching;
+- ``viewer``: the view, with a Foxglove viewer in another process subscribed to every channel;
+- ``stuck``: the same, plus a second viewer that subscribes to everything and never reads.
+
+For each: the servo's timing, the state's latency at the zenoh subscriber, and what the reading
+viewer got (messages a second by channel, and the tick channel's latency: its wall clock on
+arrival minus the message's log time, which is the tick's time on the same clock).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config
+from ..server import Server
+from ..transport.bridge import ZenohBridge
+from ..transport.foxglove import FoxgloveView
+from .servo import STARTUP_S, timing
+from .zenoh import _port, _subscriber, client_cpus, percentiles_us
+
+VIEWER = textwrap.dedent(
+    """
+    import asyncio, collections, json, os, struct, sys, time, websockets
+    port, out, stuck = int(sys.argv[1]), sys.argv[2], sys.argv[3] == "stuck"
+    os.sched_setaffinity(0, {int(c) for c in sys.argv[4].split(",")})  # off the servo's CPU
+    async def view():
+        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None,
+                                      max_queue=4 if stuck else None) as ws:
+            await ws.recv()  # serverInfo
+            channels = {}
+            while not channels:
+                op = json.loads(await ws.recv())
+                channels = {c["id"]: c["topic"] for c in op.get("channels", [])}
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": c, "channelId": c} for c in channels]}))
+            print("ready", flush=True)
+            if stuck:
+                await asyncio.sleep(3600)
+            counts, lat, first, last = collections.Counter(), [], None, None
+            try:
+                async for frame in ws:
+                    if isinstance(frame, str):
+                        continue
+                    now = time.time_ns()
+                    sub, log_time = struct.unpack_from("<IQ", frame, 1)
+                    topic = channels[sub]
+                    counts[topic] += 1
+                    if topic.endswith("/ticks"):
+                        lat.append(now - log_time)
+                    first, last = first or now, now
+            except websockets.ConnectionClosed:
+                pass
+            span = (last - first) / 1e9 if first and last > first else 0.0
+            json.dump({"per_s": {t: n / span for t, n in counts.items()} if span else {}, "tick_latency_ns": lat}, open(out, "w"))
+    asyncio.run(view())
+    """
+)
+
+KINDS = ("none", "served", "viewer", "stuck")
+
+
+def _viewer(port: int, out: Path, cpus: str, stuck: bool) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", VIEWER, str(port), str(out), "stuck" if stuck else "-", cpus], stdout=subprocess.PIPE, text=True)
+    proc.stdout.readline()
+    return proc
+
+
+def _block(config: Config, kind: str, seconds: float, tmp: Path) -> tuple[np.ndarray, np.ndarray, dict | None]:
+    """One run of ``seconds``: (the servo's period errors ns, the state's latencies ns after the
+    first STARTUP_S, what the reading viewer got or None)."""
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    cfg = replace(config, zenoh=replace(config.zenoh, listen=(endpoint,)), foxglove=replace(config.foxglove, enabled=True, host="127.0.0.1", port=0))
+    errors = []
+    server = Server(cfg, sinks=[lambda b: errors.append(b["period_error_ns"].copy())])
+    server.attach(ZenohBridge(server, cfg.zenoh))
+    cpus = client_cpus(config, roaming=False)
+    viewers = []
+    if kind != "none":
+        view = FoxgloveView(server, cfg.foxglove)
+        server.attach(view, interval_s=1.0 / cfg.foxglove.display_hz)
+    sub = _subscriber(endpoint, tmp / "state.npz", cpus)
+    try:
+        server.start(duration_s=seconds)
+        if kind in ("viewer", "stuck"):  # once the view is up (started with the server)
+            viewers = [_viewer(view.port, tmp / "viewer.json", cpus, stuck=False)]
+            if kind == "stuck":
+                viewers.append(_viewer(view.port, tmp / "stuck.json", cpus, stuck=True))
+        server.wait(seconds + 30)
+        server.stop()
+        sub.wait(timeout=60)
+        if viewers:
+            viewers[0].wait(timeout=60)
+    finally:
+        for v in viewers:
+            v.kill()
+    got = np.load(tmp / "state.npz")
+    latency = got["latency_ns"][got["ticks"] >= STARTUP_S * config.servo.rate_hz]
+    seen = json.loads((tmp / "viewer.json").read_text()) if viewers else None
+    return np.concatenate(errors), latency, seen
+
+
+def run(config: Config, args) -> dict:
+    quick = os.environ.get("OMNI_BENCH_QUICK") == "1"
+    rounds, seconds = (1, 3.0) if quick else (3, 10.0)
+    period = int(round(1e9 / config.servo.rate_hz))
+    acc = {kind: {"errors": [], "latency": [], "seen": []} for kind in KINDS}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(rounds):
+            for kind in KINDS:
+                err, lat, seen = _block(config, kind, seconds, Path(tmp))
+                acc[kind]["errors"].append(err)
+                acc[kind]["latency"].append(lat)
+                acc[kind]["seen"].append(seen)
+                time.sleep(0.5)
+    result = {}
+    for kind, a in acc.items():
+        r = {"servo": timing(np.concatenate(a["errors"]), period), "state_latency_us": percentiles_us(np.concatenate(a["latency"]))}
+        if kind in ("viewer", "stuck"):
+            seen = a["seen"]
+            topics = sorted({t for s in seen for t in s["per_s"]})
+            r["viewer_messages_per_s"] = {t: float(np.median([s["per_s"].get(t, 0.0) for s in seen])) for t in topics}
+            r["viewer_tick_latency_ms"] = {q: float(np.percentile(np.concatenate([s["tick_latency_ns"] for s in seen]), p)) / 1e6
+                                           for q, p in (("p50", 50), ("p99", 99))}  # fmt: skip
+        result[kind] = r
+    none = result["none"]
+    for kind in ("served", "viewer", "stuck"):
+        result[kind]["ratios_to_none"] = {
+            "servo_p99": result[kind]["servo"]["period_error_us"]["p99"] / max(none["servo"]["period_error_us"]["p99"], 1e-3),
+            "state_latency_p50": result[kind]["state_latency_us"]["p50"] / none["state_latency_us"]["p50"],
+            "state_latency_p99": result[kind]["state_latency_us"]["p99"] / none["state_latency_us"]["p99"],
+        }
+    result["blocks"] = {"rounds": rounds, "seconds": seconds, "order": list(KINDS)}
+    return result

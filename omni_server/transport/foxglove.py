@@ -1,0 +1,118 @@
+"""The live Foxglove view: a run (or a replay) served over Foxglove's WebSocket protocol with
+foxglove-sdk, in the recording's ROS 2 channels and types.
+
+- ``/tf``, ``/<device>/joint_states``, ``pose``, ``wrench``, ``haptics`` (the arm, tip, proxy and
+  force arrow): at ``display_hz``, from ``recording/display.py`` as in a recording;
+- ``/<device>/scene``: the scene's meshes, sent again to each viewer that subscribes (a viewer
+  that connects late still sees them) and on every scene change;
+- ``/<device>/ticks``: every field of the record, one tick in ``rate / tick_hz``, for plots;
+- ``/rosout``: start, faults rising and clearing, commands taken and refused.
+
+It reads the ring on its own thread every ``1 / display_hz`` s (servo/edge.py ``Feeder``), so a
+viewer costs the servo nothing and the zenoh subscribers one GIL-holding thread beside theirs.
+Each viewer's queue is the SDK's, bounded (``message_backlog_size``, oldest data dropped first).
+It takes no commands: no client publishing, no parameters, no services.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import foxglove
+import numpy as np
+from foxglove.websocket import ServerListener
+
+from ..config import FoxgloveConfig
+from ..errors import ConfigError, describe
+from ..notes import Throttle
+from ..recording import ros2, ticks
+from ..recording.display import Display
+from ..servo.clock import python_monotonic_ns
+from .host import BridgeHost
+
+log = logging.getLogger("omni_server.transport")
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+class SceneLatch(ServerListener):
+    """Sends the scene again to each viewer that subscribes to it (the SDK's other callbacks keep
+    their defaults: nothing)."""
+
+    def __init__(self, view: "FoxgloveView"):
+        self.view = view
+
+    def on_subscribe(self, client, channel) -> None:
+        view = self.view
+        if channel.topic == view.scene_topic and view.scene_message is not None:
+            view.channels["scene"].log(view.scene_message, log_time=python_monotonic_ns() + view.display.offset)
+
+
+class FoxgloveView:
+    """Serves ``host`` (a ``Server`` or a ``Playback``) to Foxglove. The WebSocket server listens
+    from construction, so a port in use is a ConfigError before the servo starts."""
+
+    component = "foxglove view"
+
+    def __init__(self, host: BridgeHost, fc: FoxgloveConfig):
+        self.host, self.fc = host, fc
+        device = host.config.zenoh.device
+        self.display = Display(host.config.device.arm, host.clock_offset_ns, fc.display_hz)
+        self.every = max(1, round(1e9 / host.period_ns / fc.tick_hz))  # ticks per tick message
+        self.feeder = None  # set by the Feeder that runs this
+        self._throttle = Throttle()
+        self._notes = None
+        self.scene_message: bytes | None = None  # the latest, for each new subscriber
+        if fc.host not in LOOPBACK:
+            log.warning("the Foxglove view listens on %s: anyone who reaches it watches the device", fc.host)
+        self.context = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(name=f"omni_server {device}", host=fc.host, port=fc.port, context=self.context,
+                                                server_listener=SceneLatch(self))  # fmt: skip
+        except Exception as e:  # the SDK raises RuntimeError with the OS's reason
+            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view on {fc.host}:{fc.port}: {describe(e)}") from None
+        self.port = self.server.port
+        schemas = {typename: foxglove.Schema(name=typename, encoding="ros2msg", data=ros2.schema(typename))
+                   for _, typename in ros2.CHANNELS.values()}  # fmt: skip
+        self.channels = {channel: foxglove.Channel(ros2.topic(channel, device), message_encoding="cdr", schema=schemas[typename],
+                                                   context=self.context)
+                         for channel, (_, typename) in ros2.CHANNELS.items()}  # fmt: skip
+        self.channels["ticks"] = foxglove.Channel(f"/{device}/ticks", message_encoding=ticks.MESSAGE_ENCODING, context=self.context,
+                                                  schema=foxglove.Schema(name=ticks.SCHEMA_NAME, encoding=ticks.SCHEMA_ENCODING, data=ticks.schema()))  # fmt: skip
+        self.scene_topic = self.channels["scene"].topic()
+
+    # -- lifecycle (the Feeder's start and close) ----------------------------------------------
+
+    def start(self) -> None:
+        now = python_monotonic_ns()
+        self._show_scene(now, self.host.scene)
+        self._notes = self.host.notes.reader()
+        self._put(*self.display.log(now, "info", f"viewing: scene {self.host.scene.name!r}, {1e9 / self.host.period_ns:g} Hz"))
+
+    def close(self) -> None:
+        if self._notes is not None:
+            self.host.notes.leave(self._notes)
+        self.server.stop()
+
+    # -- publishing (on the Feeder's thread) ---------------------------------------------------
+
+    def __call__(self, batch: np.ndarray) -> None:
+        for message in self.display.messages(batch):
+            self._put(*message)
+        kept = batch[batch["tick"] % self.every == 0]
+        channel = self.channels["ticks"]
+        for t_ns, data in zip(kept["t_ns"].tolist(), ticks.payloads(kept)):
+            channel.log(data, log_time=t_ns + self.display.offset)
+        while self._notes:
+            t_ns, kind, level, text, data = self._notes.popleft()
+            if kind == "scene" and data is not None:
+                self._show_scene(t_ns, data["scene"])
+            if (line := self._throttle.text(t_ns, kind, text)) is not None:
+                self._put(*self.display.log(t_ns, level, line))
+
+    def _show_scene(self, t_ns: int, scene) -> None:
+        _, _, self.scene_message = message = self.display.scene(t_ns, scene)
+        self._put(*message)
+
+    def _put(self, channel: str, t_ns: int, data: bytes) -> None:
+        self.channels[channel].log(data, log_time=t_ns + self.display.offset)
