@@ -77,6 +77,7 @@ FIGURES = {
     "fkmv": "fig12_fkmv.png",
     "manipulability": "fig13_14_manipulability.png",
     "force": "force_contact.png",
+    "view": "view_still.png",
 }
 
 
@@ -290,6 +291,42 @@ def _plot_trajectory(ax3, ax2, t, x, contact, scene):
     return path3
 
 
+def _plot_still(ax, records: np.ndarray, i: int, rate_hz: float, scene, arm: kin.Arm) -> None:
+    """The live view's 3-D scene at tick ``i``, as Foxglove draws it from the haptics channel: the
+    scene, the arm and stylus (``ros2.arm_outline``), the tip, the proxy and the force arrow (at
+    ros2.ARROW_M_PER_N), with the tip's path over the second around it."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from ..recording import ros2
+
+    def up(p):  # matplotlib's vertical axis is the paper's y
+        return np.asarray(p)[..., [0, 2, 1]]
+
+    rec, span = records[i], int(rate_hz)
+    outline = ros2.arm_outline(rec, arm)
+    near = records["x"][max(0, i - span) : i + span]
+    lo = np.minimum(outline.min(axis=0), near.min(axis=0))
+    hi = np.maximum(outline.max(axis=0), near.max(axis=0))
+    if scene is not None:
+        lo, hi = np.minimum(lo, scene.bounds[0]), np.maximum(hi, scene.bounds[1])
+    pad = 0.03 * (hi - lo).max()
+    lo, hi = lo - pad, hi + pad
+    if scene is not None:
+        ax.add_collection3d(Poly3DCollection(up(_scene_triangles(scene, lo, hi)), facecolor="0.7", edgecolor="0.5", linewidth=0.2,
+                                             alpha=0.35))  # fmt: skip
+    ax.plot(*up(near).T, color="tab:blue", linewidth=0.8, alpha=0.5, label="tip path, 2 s")
+    ax.plot(*up(outline[:4]).T, color="0.35", linewidth=5, solid_capstyle="round", label="arm (turret, upper arm, forearm)")
+    ax.plot(*up(outline[3:]).T, color="0.55", linewidth=3, solid_capstyle="round", label="stylus")
+    ax.scatter(*up(rec["x"]), color="gold", s=30, depthshade=False, label="tip")
+    ax.scatter(*up(rec["proxy"]), color="tab:blue", s=30, depthshade=False, label="proxy")
+    tip, arrow = up(rec["x"]), up(rec["force"]) * ros2.ARROW_M_PER_N
+    ax.quiver(*tip, *arrow, color="tab:red", linewidth=2, arrow_length_ratio=0.3, label=f"force {np.linalg.norm(rec['force']):.2f} N")
+    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[2], hi[2]), zlim=(lo[1], hi[1]), xlabel="x (m)", ylabel="z (m)", zlabel="y (m)")
+    ax.set_box_aspect(up(hi - lo))
+    ax.view_init(elev=20, azim=-60)
+    ax.legend(loc="upper left", fontsize=8)
+
+
 def _plot_validation(fig, t, recorded, model, err_main, err_extra, labels) -> None:
     """Three component panels (recorded vs model) and one error panel; Figs. 8, 9, 11 and 12."""
     axes = fig.subplots(4, 1, sharex=True)
@@ -391,6 +428,12 @@ def figures(records: np.ndarray, scene, arm: kin.Arm, out_dir: Path, summary: di
     ax.set_title(f"Force feedback: max {summary['max_force_n']:.2f} N, {summary['contacts']} contacts, "
                  f"{summary['time_in_contact_s']:.2f} s in contact")  # fmt: skip
     save(fig, "force")
+
+    i = int(np.argmax(np.linalg.norm(force, axis=1)))
+    fig = plt.figure(figsize=(9, 8), constrained_layout=True)
+    _plot_still(fig.add_subplot(projection="3d"), records, i, summary["rate_hz"], scene, arm)
+    fig.suptitle(f"The live view at its largest force, {t[i] - t[0]:.2f} s in (tick {int(records['tick'][i])})")
+    save(fig, "view")
     return written
 
 

@@ -122,13 +122,12 @@ def _marker(t_ns: int, ns: str, kind: int, *, points=(), position=(0.0, 0.0, 0.0
 
 def arm_outline(rec, arm: kinematics.Arm) -> np.ndarray:
     """(5, 3) m: the arm's joints (``kinematics.arm_points``: turret foot, shoulder, elbow, tip)
-    and the stylus's end, along its measured axis (the orientation's z) or else the forearm's."""
+    and the stylus's end along its axis, the orientation's z (toward the user at the identity,
+    as drawn where the driver measures no orientation)."""
+    q = np.asarray(rec["orientation"], dtype=float)
+    w, x, y, z = q if np.isfinite(q).all() else (1.0, 0.0, 0.0, 0.0)
+    axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
     points = kinematics.arm_points(rec["q"], arm)
-    w, x, y, z = np.asarray(rec["orientation"], dtype=float)
-    if np.isfinite([w, x, y, z]).all():
-        axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
-    else:
-        axis = points[3] - points[2]
     return np.vstack([points, points[3] + STYLUS_M * axis / np.linalg.norm(axis)])
 
 
