@@ -110,7 +110,12 @@ def test_a_live_view_shows_the_run_to_viewers_in_other_processes_and_a_stuck_one
     spacing = np.diff([stamp(m.header) for _, m in states]) / 1e6
     assert len(states) > 4 * 60 and np.median(spacing) == pytest.approx(1000 / 60, abs=1.0)
     assert all(list(m.name) == ["waist", "shoulder", "elbow", "yaw", "pitch", "roll"] for _, m in states)
-    for (_, tf), (_, haptics), (_, pose) in zip(topics["/tf"], topics["/omni0/haptics"], topics["/omni0/pose"]):
+    # The channels of one display tick share its stamp (each channel's subscription took effect on its own).
+    by_stamp = [{stamp(header(m)): m for _, m in topics[topic]} for topic, header in (
+        ("/tf", lambda m: m.transforms[0].header), ("/omni0/haptics", lambda m: m.markers[0].header), ("/omni0/pose", lambda m: m.header))]
+    common = sorted(set(by_stamp[0]) & set(by_stamp[1]) & set(by_stamp[2]))
+    assert len(common) >= len(states) - 2
+    for tf, haptics, pose in ([views[t] for views in by_stamp] for t in common):
         markers = {m.ns: m for m in haptics.markers}
         arm = np.array([[p.x, p.y, p.z] for p in markers["arm"].points])
         tip = tf.transforms[0].transform.translation

@@ -17,6 +17,7 @@ It takes no commands: no client publishing, no parameters, no services.
 from __future__ import annotations
 
 import logging
+import time
 
 import foxglove
 import numpy as np
@@ -33,6 +34,7 @@ from .host import BridgeHost
 log = logging.getLogger("omni_server.transport")
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+LINGER_S = 0.2
 
 
 class SceneLatch(ServerListener):
@@ -92,6 +94,7 @@ class FoxgloveView:
     def close(self) -> None:
         if self._notes is not None:
             self.host.notes.leave(self._notes)
+        time.sleep(LINGER_S)  # the SDK sends from its own threads: let the run's last messages (its shutdown) go first
         self.server.stop()
 
     # -- publishing (on the Feeder's thread) ---------------------------------------------------
