@@ -20,6 +20,8 @@ LOGGED_FAULTS = faults.ZEROING | faults.SHUTDOWN
 
 #: (channel, t_ns on the loop's clock, CDR message)
 Message = tuple[str, int, bytes]
+#: The channels of the views, at the first tick of each display period.
+VIEWS = ("tf", "joint_states", "pose", "wrench", "haptics")
 
 
 class Display:
@@ -37,11 +39,12 @@ class Display:
     def scene(self, t_ns: int, scene) -> Message:
         return "scene", t_ns, ros2.serialize(ros2.scene_meshes(t_ns + self.offset, scene))
 
-    def messages(self, batch: np.ndarray) -> list[Message]:
-        """The display channels at the first tick of each display period, then the fault logs."""
+    def messages(self, batch: np.ndarray, views: bool = True) -> list[Message]:
+        """The display channels at the first tick of each display period (unless ``views`` is
+        False: nobody is watching them), then the fault logs."""
         if not len(batch):
             return []
-        return self._views(batch) + self._fault_edges(batch)
+        return (self._views(batch) if views else []) + self._fault_edges(batch)
 
     def _views(self, batch: np.ndarray) -> list[Message]:
         t = batch["t_ns"].astype(np.int64)

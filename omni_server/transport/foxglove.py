@@ -27,7 +27,7 @@ from ..config import FoxgloveConfig
 from ..errors import ConfigError, describe
 from ..notes import Throttle
 from ..recording import ros2, ticks
-from ..recording.display import Display
+from ..recording.display import VIEWS, Display
 from ..servo.clock import python_monotonic_ns
 from .host import BridgeHost
 
@@ -100,12 +100,15 @@ class FoxgloveView:
     # -- publishing (on the Feeder's thread) ---------------------------------------------------
 
     def __call__(self, batch: np.ndarray) -> None:
-        for message in self.display.messages(batch):
+        # What nobody subscribes to is not built: a view served to nobody costs the fault logs.
+        watched = any(self.channels[c].has_sinks() for c in VIEWS)
+        for message in self.display.messages(batch, views=watched):
             self._put(*message)
-        kept = batch[batch["tick"] % self.every == 0]
         channel = self.channels["ticks"]
-        for t_ns, data in zip(kept["t_ns"].tolist(), ticks.payloads(kept)):
-            channel.log(data, log_time=t_ns + self.display.offset)
+        if channel.has_sinks():
+            kept = batch[batch["tick"] % self.every == 0]
+            for t_ns, data in zip(kept["t_ns"].tolist(), ticks.payloads(kept)):
+                channel.log(data, log_time=t_ns + self.display.offset)
         while self._notes:
             t_ns, kind, level, text, data = self._notes.popleft()
             if kind == "scene" and data is not None:
