@@ -168,3 +168,28 @@ def test_a_port_in_use_is_one_line_with_the_config_code():
     assert "foxglove.port: cannot serve the Foxglove view on 127.0.0.1" in line and "Address already in use" in line
     r = run_cli("run", "--duration", "1", "--foxglove", "localhost:http")
     assert r.returncode == 3 and "--foxglove: foxglove.port: expected [HOST:]PORT, got 'localhost:http'" in r.stderr, r.stderr
+
+
+FLOOD = """
+import asyncio, os, sys, websockets
+async def flood():
+    async with websockets.connect("ws://127.0.0.1:" + sys.argv[1], subprotocols=["foxglove.sdk.v1"]) as ws:
+        for _ in range(3000):  # message data on a client channel never advertised
+            await ws.send(b"\\x01\\x01\\x00\\x00\\x00" + os.urandom(16))
+        await asyncio.sleep(1.0)
+asyncio.run(flood())
+"""
+
+
+def test_a_client_flooding_bad_frames_neither_floods_stderr_nor_stops_the_run():
+    proc, view = serving("run", "--duration", "6", "--set", "zenoh.enabled=false")
+    try:
+        flood = subprocess.run([sys.executable, "-c", FLOOD, str(view)], capture_output=True, text=True, timeout=60)
+        assert flood.returncode == 0, flood.stderr
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    said = [line for line in err.splitlines() if "unknown channel" in line]
+    assert 1 <= len(said) <= 3, said  # the SDK's line for each of 3,000 bad frames, once a second
+    assert said[0].startswith("omni-server: warning: foxglove view: ")

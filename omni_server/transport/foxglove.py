@@ -37,6 +37,37 @@ LOOPBACK = ("127.0.0.1", "localhost", "::1")
 LINGER_S = 0.2
 
 
+class OncePerSecond(logging.Filter):
+    """Lets one record a second through, saying how many it held back: the SDK logs a line for
+    each bad frame a client sends (``Received message for unknown channel``), and a client's
+    flood must not flood stderr."""
+
+    def __init__(self):
+        super().__init__()
+        self.last, self.held = -1.0, 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        now = time.monotonic()
+        if now - self.last < 1.0:
+            self.held += 1
+            return False
+        if self.held:
+            record.msg, record.args = f"{record.getMessage()} (and {self.held} more held back)", None
+        self.last, self.held = now, 0
+        return True
+
+
+def _quiet_sdk() -> None:
+    """The SDK's log (logger ``foxglove`` and below) as one-line warnings, at most one a second."""
+    sdk = logging.getLogger("foxglove")
+    if not sdk.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("omni-server: warning: foxglove view: %(message)s"))
+        handler.addFilter(OncePerSecond())
+        sdk.addHandler(handler)
+        sdk.propagate = False
+
+
 class SceneLatch(ServerListener):
     """Sends the scene again to each viewer that subscribes to it (the SDK's other callbacks keep
     their defaults: nothing)."""
@@ -67,6 +98,7 @@ class FoxgloveView:
         self.scene_message: bytes | None = None  # the latest, for each new subscriber
         if fc.host not in LOOPBACK:
             log.warning("the Foxglove view listens on %s: anyone who reaches it watches the device", fc.host)
+        _quiet_sdk()
         self.context = foxglove.Context()
         try:
             self.server = foxglove.start_server(name=f"omni_server {device}", host=fc.host, port=fc.port, context=self.context,
