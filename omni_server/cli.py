@@ -297,9 +297,14 @@ def _cmd_replay(config: Config, args) -> int:
     passes = 0
     for sink in sinks:
         sink.start()
+
+    def publish(batch):
+        for sink in sinks:
+            sink(batch)
+
     try:
         while not stop:
-            playback.play(lambda batch: [sink(batch) for sink in sinks], lambda: bool(stop))
+            playback.play(publish, lambda: bool(stop))
             passes += 1
             if not args.loop:
                 break

@@ -15,7 +15,7 @@ from .servo.clock import python_monotonic_ns
 
 #: A reader keeps at most this many notes it has not taken.
 QUEUE = 4096
-#: A note kind (e.g. a stream of remote forces) is logged at most this often (s).
+#: A note kind (e.g. a stream of remote forces) is logged at most this often (s), by default.
 INTERVAL = 0.25
 
 
@@ -42,16 +42,17 @@ class Notes:
 
 
 class Throttle:
-    """Passes one note of a kind per ``INTERVAL`` and counts the ones it holds back."""
+    """Passes one line of a kind per ``interval_s`` and counts the ones it holds back."""
 
-    def __init__(self):
+    def __init__(self, interval_s: float = INTERVAL):
+        self.interval_s = interval_s
         self._last: dict[str, tuple[float, int]] = {}  # kind -> (last passed, held back since)
 
     def text(self, t_ns: int, kind: str, text: str) -> str | None:
         """The line to log for this note, or None to hold it back."""
         last, held = self._last.get(kind, (-np.inf, 0))
-        if (t_ns - last) * 1e-9 < INTERVAL:
+        if (t_ns - last) * 1e-9 < self.interval_s:
             self._last[kind] = (last, held + 1)
             return None
         self._last[kind] = (t_ns, 0)
-        return text + (f" (and {held} more since the last note)" if held else "")
+        return text + (f" (and {held} more since the last)" if held else "")

@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import faults
 from ..kinematics import Arm
-from . import ros2
+from . import ros2, ticks
 
 DISPLAY_HZ = 60.0
 #: Flags logged when they rise and when they clear: the ones that zero the force, and shutdown.
@@ -22,6 +22,13 @@ LOGGED_FAULTS = faults.ZEROING | faults.SHUTDOWN
 Message = tuple[str, int, bytes]
 #: The channels of the views, at the first tick of each display period.
 VIEWS = ("tf", "joint_states", "pose", "wrench", "haptics")
+
+
+def channels(device: str) -> dict[str, tuple[str, str, bytes]]:
+    """Every channel a viewer is shown, the tick channel first: name -> (topic, ROS 2 type, its
+    message definition). Each is a ros2msg schema with CDR messages."""
+    return {"ticks": (f"/{device}/ticks", ticks.SCHEMA_NAME, ticks.schema())} | {
+        channel: (ros2.topic(channel, device), typename, ros2.schema(typename)) for channel, (_, typename) in ros2.CHANNELS.items()}
 
 
 class Display:

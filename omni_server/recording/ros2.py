@@ -7,6 +7,8 @@ Frames: ``base`` is the device frame of the paper (m); ``tip`` and ``proxy`` han
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
@@ -44,6 +46,7 @@ def topic(channel: str, device: str) -> str:
     return name if name.startswith("/") else f"/{device}/{name}"
 
 
+@functools.cache
 def schema(typename: str) -> bytes:
     """The message definition, its dependencies after it, as ROS 2 tools write them."""
     return STORE.generate_msgdef(typename, ros_version=2)[0].encode()

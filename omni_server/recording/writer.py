@@ -30,8 +30,8 @@ from ..notes import Throttle
 from ..servo.clock import python_monotonic_ns
 from ..servo.scheduling import yield_to_servo
 from ..servo.loop import CT, EXIT_MAX_TICKS, EXIT_STOP
-from . import ros2, ticks
-from .display import DISPLAY_HZ, Display
+from . import ticks
+from .display import DISPLAY_HZ, Display, channels
 
 #: Uncompressed bytes per chunk: about 0.6 s of ticks at 1 kHz, with the display channels.
 CHUNK_BYTES = 256 * 1024
@@ -51,13 +51,11 @@ class RecordingWriter:
         self._file = open(self.path, "wb")
         self._mcap = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._mcap.start(profile="ros2", library=f"omni_server {__version__}")
-        schema = self._mcap.register_schema(ticks.SCHEMA_NAME, ticks.SCHEMA_ENCODING, ticks.schema())
-        self._channels = {"ticks": self._mcap.register_channel(f"/{device}/ticks", ticks.MESSAGE_ENCODING, schema)}
-        schemas: dict[str, int] = {}
-        for channel, (_, typename) in ros2.CHANNELS.items():
+        self._channels, schemas = {}, {}
+        for channel, (topic, typename, definition) in channels(device).items():
             if typename not in schemas:
-                schemas[typename] = self._mcap.register_schema(typename, "ros2msg", ros2.schema(typename))
-            self._channels[channel] = self._mcap.register_channel(ros2.topic(channel, device), "cdr", schemas[typename])
+                schemas[typename] = self._mcap.register_schema(typename, ticks.SCHEMA_ENCODING, definition)
+            self._channels[channel] = self._mcap.register_channel(topic, ticks.MESSAGE_ENCODING, schemas[typename])
         self._sequence = dict.fromkeys(self._channels, 0)
         for name, data in metadata.items():
             self._mcap.add_metadata(name, data)

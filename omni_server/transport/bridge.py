@@ -21,6 +21,7 @@ import zenoh
 from .. import commands, faults
 from ..config import ZenohConfig
 from ..errors import ConfigError, OmniError, describe
+from ..notes import Throttle
 from ..rendering.safety import SP
 from . import wire
 from .host import BridgeHost
@@ -114,7 +115,7 @@ class ZenohBridge:
         self._next_stats = 0.0
         self._window: list[np.ndarray] = []
         self.rejected = 0
-        self._last_log, self._logged = -1.0, 0  # when a refusal was last logged, and how many by then
+        self._log_throttle = Throttle(1.0)  # refusals reach stderr at most once a second
         self._declared = []
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -237,11 +238,8 @@ class ZenohBridge:
         (a flood of bad commands must not flood stderr, or block on it)."""
         self.rejected += 1
         self.server.note("refused", level, text)
-        now = time.monotonic()
-        if now - self._last_log >= 1.0:
-            more = f" (and {self.rejected - self._logged - 1} more refused since the last)" if self.rejected - self._logged > 1 else ""
-            getattr(log, level)(text + more)
-            self._last_log, self._logged = now, self.rejected
+        if (line := self._log_throttle.text(time.monotonic_ns(), "refused", text)) is not None:
+            getattr(log, level)(line)
 
     def _check(self, payload: bytes) -> None:
         if not self.server.config.control.allow_remote:

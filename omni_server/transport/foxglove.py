@@ -26,8 +26,8 @@ from foxglove.websocket import ServerListener
 from ..config import FoxgloveConfig
 from ..errors import ConfigError, describe
 from ..notes import Throttle
-from ..recording import ros2, ticks
-from ..recording.display import VIEWS, Display
+from ..recording import ticks
+from ..recording.display import VIEWS, Display, channels
 from ..servo.clock import python_monotonic_ns
 from .host import BridgeHost
 
@@ -44,17 +44,12 @@ class OncePerSecond(logging.Filter):
 
     def __init__(self):
         super().__init__()
-        self.last, self.held = -1.0, 0
+        self.throttle = Throttle(1.0)
 
     def filter(self, record: logging.LogRecord) -> bool:
-        now = time.monotonic()
-        if now - self.last < 1.0:
-            self.held += 1
-            return False
-        if self.held:
-            record.msg, record.args = f"{record.getMessage()} (and {self.held} more held back)", None
-        self.last, self.held = now, 0
-        return True
+        line = self.throttle.text(time.monotonic_ns(), "sdk", record.getMessage())
+        record.msg, record.args = line, None
+        return line is not None
 
 
 def _quiet_sdk() -> None:
@@ -88,7 +83,7 @@ class FoxgloveView:
     component = "foxglove view"
 
     def __init__(self, host: BridgeHost, fc: FoxgloveConfig):
-        self.host, self.fc = host, fc
+        self.host = host
         device = host.config.zenoh.device
         self.display = Display(host.config.device.arm, host.clock_offset_ns, fc.display_hz)
         self.every = max(1, round(1e9 / host.period_ns / fc.tick_hz))  # ticks per tick message
@@ -106,13 +101,9 @@ class FoxgloveView:
         except Exception as e:  # the SDK raises RuntimeError with the OS's reason
             raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view on {fc.host}:{fc.port}: {describe(e)}") from None
         self.port = self.server.port
-        schemas = {typename: foxglove.Schema(name=typename, encoding="ros2msg", data=ros2.schema(typename))
-                   for _, typename in ros2.CHANNELS.values()}  # fmt: skip
-        self.channels = {channel: foxglove.Channel(ros2.topic(channel, device), message_encoding="cdr", schema=schemas[typename],
-                                                   context=self.context)
-                         for channel, (_, typename) in ros2.CHANNELS.items()}  # fmt: skip
-        self.channels["ticks"] = foxglove.Channel(f"/{device}/ticks", message_encoding=ticks.MESSAGE_ENCODING, context=self.context,
-                                                  schema=foxglove.Schema(name=ticks.SCHEMA_NAME, encoding=ticks.SCHEMA_ENCODING, data=ticks.schema()))  # fmt: skip
+        self.channels = {channel: foxglove.Channel(topic, message_encoding=ticks.MESSAGE_ENCODING, context=self.context,
+                                                   schema=foxglove.Schema(name=typename, encoding=ticks.SCHEMA_ENCODING, data=definition))
+                         for channel, (topic, typename, definition) in channels(device).items()}  # fmt: skip
         self.scene_topic = self.channels["scene"].topic()
 
     # -- lifecycle (the Feeder's start and close) ----------------------------------------------
