@@ -15,7 +15,7 @@ from omni_server.server import Server
 from omni_server.servo import loop as L
 from omni_server.recording.resim import Resimulation
 
-server = Server(load_config(None, ["zenoh.enabled=false", "servo.stale_geometry_ms=1000"]))
+server = Server(load_config(None, ["zenoh.enabled=false"]))
 server.feed.refresh()
 args = server._args()
 new = hasattr(L, "LoopArgs")

@@ -103,7 +103,6 @@ class ServoConfig:
     max_velocity: float = setting(1.5, gt=0.0, le=10.0, doc="software velocity limit: faster zeroes the force (m/s)")
     velocity_filter_hz: float = setting(80.0, gt=0.0, le=2000.0, doc="cut-off of the joint velocity filter (Hz)")
     overrun_streak: int = setting(5, ge=1, le=1000, doc="this many late ticks in a row zero the force")
-    stale_geometry_ms: float = setting(50.0, gt=0.0, le=1000.0, doc="the scene thread silent this long zeroes the force (ms)")
     edge_interval_us: float = setting(5000.0, ge=50.0, le=20000.0, doc="the edge thread (statistics, the watchdog's feed) drains the ring this often (us)")
     edge_timeout_ms: float = setting(2000.0, ge=0.0, le=60000.0, doc="edge thread silent this long zeroes the force; 0 off (ms)")
     passivity: bool = setting(False, doc="time-domain passivity controller (Hannaford & Ryu 2002)")
@@ -145,7 +144,7 @@ class SceneConfig:
     """``[scene]``: what to touch, and how the loop is told which objects are near."""
 
     path: str = setting("scenes/default.toml", doc="scene file; relative paths from the config file's folder, else the repo")
-    local_radius: float = setting(0.05, gt=0.0, le=0.5, doc="the loop renders the objects this near the proxy (m); the tip may move this far between refreshes")
+    local_radius: float = setting(0.05, gt=0.0, le=0.5, doc="the scene thread names the objects this near the proxy (m); past it the loop renders on every object")
     max_triangles: int = setting(400_000, ge=1000, le=4_000_000, doc="most triangles in a scene; the loop holds two scenes this large")
     max_mesh_mb: float = setting(32.0, gt=0.0, le=4096.0, doc="largest mesh file read (MB); larger ones are refused unread")
     refresh_hz: float = setting(500.0, ge=20.0, le=5000.0, doc="scene thread refresh rate (Hz)")
@@ -284,6 +283,15 @@ MOVED = {
 }
 
 
+#: Keys an older version read and this one has no use for -> why. They load with one
+#: ``ConfigWarning`` each and are dropped, so older files and recordings still load.
+RETIRED = {"servo.stale_geometry_ms": "the loop no longer waits on the scene thread (docs/rendering.md)"}
+
+
+def _retired(source: str, key: str) -> None:
+    warnings.warn(f"{source}: {key} is no longer used: {RETIRED[key]} (ignored)", ConfigWarning, stacklevel=4)
+
+
 def _moved(source: str, old: str, new: str) -> None:
     warnings.warn(f"{source}: {old} moved to {new} (accepted)", ConfigWarning, stacklevel=4)
 
@@ -310,6 +318,12 @@ def _move_old_keys(table: dict, source: str) -> None:
             raise _both(source, old, new)
         target[new_leaf] = holder.pop(old_leaf)
         _moved(source, old, new)
+    for key in RETIRED:
+        *parents, leaf = key.split(".")
+        holder = _table_at(table, parents)
+        if holder is not None and leaf in holder:
+            del holder[leaf]
+            _retired(source, key)
 
 
 def _table_at(table: dict, parts: list[str]) -> dict | None:
@@ -324,6 +338,11 @@ def _moved_overrides(parsed: list[tuple[str, Any]]) -> list[tuple[str, Any]]:
     keys = {key for key, _ in parsed}
     renamed, warned = [], set()
     for key, value in parsed:
+        if key in RETIRED:
+            if key not in warned:
+                _retired(SET_SOURCE, key)
+                warned.add(key)
+            continue
         if key in MOVED:
             if MOVED[key] in keys:
                 raise _both(SET_SOURCE, key, MOVED[key])

@@ -9,9 +9,11 @@ NONE = 0
 NONFINITE = 1 << 0
 #: The tip moved faster than the software velocity limit.
 VELOCITY_LIMIT = 1 << 1
-#: A free proxy reached the edge of the cover, the sphere the near objects are complete in.
+#: Recordings of earlier versions only: a free proxy reached the edge of the scene thread's cover.
+#: The loop now renders on every object past it (ALL_OBJECTS).
 GEOMETRY_EXHAUSTED = 1 << 2
-#: The scene thread did not refresh in time (stalled).
+#: Recordings of earlier versions only: the scene thread did not refresh in time. The loop no
+#: longer waits on it; a re-simulation of such a recording still zeroes these ticks.
 GEOMETRY_STALE = 1 << 3
 #: The driver reported an error, or returned non-finite joint angles.
 DRIVER_ERROR = 1 << 4
@@ -32,6 +34,10 @@ CONTACT = 1 << 11
 #: The device's own tip position disagreed with the forward kinematics of its joint angles by
 #: more than ``driver.openhaptics.position_tolerance`` (informational: tau = J^T F depends on the angles only).
 MODEL_MISMATCH = 1 << 12
+#: The loop rendered on every object of the scene: the scene thread's cover did not hold the
+#: proxy's reach this tick (the thread was late, or the hand outran it). Informational: the
+#: force is the same as on the near objects.
+ALL_OBJECTS = 1 << 13
 
 ZEROING = NONFINITE | VELOCITY_LIMIT | GEOMETRY_EXHAUSTED | GEOMETRY_STALE | DRIVER_ERROR | OVERRUN | EDGE_DEAD
 

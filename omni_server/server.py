@@ -31,7 +31,7 @@ from .servo.edge import Edge, Feeder, Sink, Stats
 from .servo.feed import SceneFeed
 from .servo.scheduled import ScheduledLoop
 from .servo.params import hold_to_limits, limits_in_force, material_limits, servo_arrays
-from .servo.shared import FB, FEEDBACK, Geometry, GeometryExchange, MeshArena, Ring, Shared
+from .servo.shared import FB, FEEDBACK, Geometry, GeometryExchange, MeshArena, Ring, Shared, every_object
 
 REPO = Path(__file__).resolve().parents[1]
 #: How long a thread may hold the GIL while another waits for it (s), while a server runs.
@@ -116,9 +116,9 @@ class Server:
     # -- the loop ------------------------------------------------------------------------------
 
     def _args(self) -> L.LoopArgs:
-        return L.LoopArgs(self.driver.io, self.arm.params, Shared(self.control, self.safety, self.feedback),
-                          Geometry(self.exchange.shared, self.exchange.private, self.arena.slots), self.ring.arrays,
-                          self.loop_state)  # fmt: skip
+        geometry = Geometry(self.exchange.shared, self.exchange.private, self.arena.slots, every_object(self.exchange.max_objects))
+        return L.LoopArgs(self.driver.io, self.arm.params, Shared(self.control, self.safety, self.feedback), geometry,
+                          self.ring.arrays, self.loop_state)  # fmt: skip
 
     def compile(self) -> float:
         """Compile (or load from cache) the loop for these arguments; returns the seconds it took."""

@@ -40,7 +40,6 @@ class World:
         for i, e in enumerate(effects):
             self.effects[i] = e
         self.n_effects = len(effects)
-        self.cover = np.array([0.0, 0.0, 0.0, 10.0])
         self.max_slide = np.inf
 
     def start(self, tip):
@@ -48,8 +47,8 @@ class World:
 
     def tick(self, tip, vel=(0.0, 0.0, 0.0)):
         out = np.empty(rf.N_OUT)
-        rf.render(np.asarray(tip, float), np.asarray(vel, float), self.mesh, self.near, len(self.near), self.cover,
-                  self.max_slide, self.materials, self.effects, self.n_effects, self.state, out)  # fmt: skip
+        rf.render(np.asarray(tip, float), np.asarray(vel, float), self.mesh, self.near, len(self.near), self.max_slide,
+                  self.materials, self.effects, self.n_effects, self.state, out)  # fmt: skip
         return out
 
 
@@ -299,28 +298,40 @@ def test_viscous_region_spring_anchor_and_magnet():
 # --- the cover ------------------------------------------------------------------------------
 
 
-def test_leaving_the_cover_fails_safe_and_the_free_proxy_catches_up():
-    w = World([box([0.06, 0.06, 0.06])])
-    w.cover = np.array([0.0, 0.04, 0.0, 0.02])
-    w.start([0.0, 0.04, 0.0])
-    # In contact, a tip beyond the cover is rendered: the proxy stays on the surface, inside it.
-    out = w.tick([0.0, 0.0, 0.0])
-    assert not int(out[rf.OUT.flags]) & faults.GEOMETRY_EXHAUSTED
-    np.testing.assert_allclose(out[:3], [0.0, K * 0.03, 0.0], atol=1e-9)
-    # In free space, a tip the proxy cannot follow within the cover zeroes the force, and the
-    # proxy goes as far as the cover lets it: the next cover, centred there, reaches farther.
-    w.start([0.0, 0.05, 0.0])
-    out = w.tick([0.05, 0.05, 0.0])
-    assert int(out[rf.OUT.flags]) & faults.GEOMETRY_EXHAUSTED and np.all(out[:3] == 0)
-    np.testing.assert_allclose(w.state[:3], [math.sqrt(0.02**2 - 0.01**2), 0.05, 0.0], rtol=1e-12)
-    w.cover = np.array([*w.state[:3], 0.05])
-    out = w.tick([0.05, 0.05, 0.0])
-    assert int(out[rf.OUT.flags]) == 0
-    np.testing.assert_array_equal(w.state[:3], [0.05, 0.05, 0.0])
-    # A proxy outside the cover (a stale or misplaced query) fails safe too.
-    w.start([0.0, 0.1, 0.0])
-    out = w.tick([0.0, 0.1, 0.0])
-    assert int(out[rf.OUT.flags]) & faults.GEOMETRY_EXHAUSTED and np.all(out[:3] == 0)
+#: Twelve boxes and spheres 30 mm apart on a grid, for the cover's property test.
+SCATTERED = [box([0.02, 0.02, 0.02], (0.03 * i, 0.03 * j, 0.0)) if (i + j) % 2 else
+             trimesh.creation.icosphere(2, radius=0.012).apply_translation((0.03 * i, 0.03 * j, 0.0))
+             for i in range(4) for j in range(3)]  # fmt: skip
+SCATTERED_WORLD = World(SCATTERED, mu_s=0.4, mu_d=0.3)
+coordinate = st.floats(-0.02, 0.11)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.tuples(coordinate, coordinate, st.floats(-0.03, 0.03)), st.tuples(st.floats(-0.03, 0.03), st.floats(-0.03, 0.03), st.floats(-0.03, 0.03)),
+       st.floats(0.0, 0.006), st.floats(0.002, 0.05), st.integers(0, 3))  # fmt: skip
+def test_objects_near_a_cover_that_holds_the_reach_give_the_tick_of_the_whole_scene(proxy, move, max_slide, radius, ticks):
+    """The near objects, by trimesh's distance (an independent count), within a cover centred on
+    the proxy: whenever ``covered`` says the tick's reach is inside it, the tick on them equals the
+    tick on every object, bit for bit; and ``covered`` holds exactly when the reach ball fits."""
+    w = SCATTERED_WORLD
+    proxy, goal = np.array(proxy), np.array(proxy) + np.array(move)
+    cover = np.array([*proxy, radius])
+    distance = np.array([trimesh.proximity.closest_point(m, proxy[None])[1][0] for m in SCATTERED])
+    near = np.flatnonzero(distance < radius).astype(np.int64)
+    reach = np.linalg.norm(goal - proxy) + max_slide
+    assert rf.covered(proxy, goal, max_slide, cover) == (reach + rf.REACH_SLACK <= radius)
+    if not rf.covered(proxy, goal, max_slide, cover):
+        return
+    # A few ticks from a proxy in free space, the goal pressing on: contact, sliding, friction.
+    state_all, state_near = rf.new_state(proxy), rf.new_state(proxy)
+    out_all, out_near = np.empty(rf.N_OUT), np.empty(rf.N_OUT)
+    for _ in range(ticks + 1):
+        rf.render(goal, np.zeros(3), w.mesh, w.near, len(w.near), max_slide, w.materials, w.effects, 0, state_all, out_all)
+        rf.render(goal, np.zeros(3), w.mesh, near, len(near), max_slide, w.materials, w.effects, 0, state_near, out_near)
+        np.testing.assert_array_equal(out_all, out_near)
+        np.testing.assert_array_equal(state_all, state_near)
+        if not rf.covered(state_all[rf.ST.proxy : rf.ST.proxy + 3], goal, max_slide, cover):
+            break
 
 
 # --- safety -----------------------------------------------------------------------------------

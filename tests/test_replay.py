@@ -33,9 +33,10 @@ def wait_for_tick(server, tick):
 @pytest.fixture(scope="module")
 def eventful(tmp_path_factory):
     """A 4 s press on a wall, with everything the environment can do to a tick: a driver error,
-    a remote force, and a scene thread stalled until the geometry went stale."""
+    a remote force, a stalled scene thread, and a cover so small (2 mm) that the loop renders now
+    on the near objects, now on every one."""
     path = tmp_path_factory.mktemp("rec") / "eventful.mcap"
-    config = load_config(None, ["driver.sim.script=press", "zenoh.enabled=false", "servo.stale_geometry_ms=20"])
+    config = load_config(None, ["driver.sim.script=press", "zenoh.enabled=false", "scene.local_radius=0.002"])
     scene = wall(500.0)
     base = SimDriver.from_config(config, scene)
     driver = SimDriver(config.device.arm, base.table, base.initial_q(), error_tick=2500)
@@ -46,7 +47,7 @@ def eventful(tmp_path_factory):
     server.apply_force([0.0, 0.4, 0.0], ttl=0.3)
     wait_for_tick(server, 3000)
     server.feed.stall()
-    time.sleep(0.06)
+    time.sleep(0.3)
     server.feed.resume()
     assert server.wait(60)
     server.stop()
@@ -58,7 +59,9 @@ def test_the_eventful_recording_holds_what_it_should(eventful):
     assert np.count_nonzero(records["object"] >= 0) > 1000, "in contact most of the run"
     assert np.any(records["flags"] & faults.DRIVER_ERROR)
     assert np.any(records["f_ext"][:, 1] == 0.4)
-    assert np.any(records["flags"] & faults.GEOMETRY_STALE)
+    wide = (records["flags"] & faults.ALL_OBJECTS) != 0
+    assert 100 < np.count_nonzero(wide) < len(records) - 100, "both the near objects and every object served"
+    assert not np.any(records["flags"] & faults.ZEROING & ~faults.DRIVER_ERROR)
     assert len(np.unique(records["geometry"])) > 1000, "the scene thread refreshed the geometry throughout"
 
 

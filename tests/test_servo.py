@@ -137,31 +137,88 @@ def test_driver_faults_zero_the_force_in_the_same_tick(fault):
     assert np.all(np.isfinite(records["tau"]))
 
 
-def test_a_stalled_scene_thread_zeroes_the_force_once_its_geometry_is_stale():
-    stalled = {}
+def _at_tick(server, tick):
+    while server.control.i8[CT.ticks] < tick:
+        time.sleep(0.0005)  # a spinning Python thread would starve the scene thread of the GIL
 
+
+#: By this tick the simulated hand presses the wall with its full 1 N.
+PRESSED = 2000
+
+
+def _pressing(records):
+    """Ticks in contact with the wall (object 0) with at least 0.5 N, or ramping out at the end."""
+    return ((records["object"] == 0) & (np.linalg.norm(records["force"], axis=1) > 0.5)) | (records["flags"] & faults.SHUTDOWN != 0)
+
+
+def test_the_force_holds_while_the_scene_thread_is_stalled():
     def stall_midway(server):
-        while server.control.i8[CT.ticks] < 2500:
-            time.sleep(0.0005)  # a spinning Python thread would starve the scene thread of the GIL
+        _at_tick(server, PRESSED + 200)
         server.feed.stall()
-        stalled["at_ns"] = time.monotonic_ns()
-        stalled["tick"] = int(server.control.i8[CT.ticks])
+        time.sleep(0.5)  # ten times what zeroed the force before
+        server.feed.resume()
 
-    records, _, _ = run(["driver.sim.script=press", "servo.stale_geometry_ms=20"], seconds=3.5, scene=wall(500.0), during=stall_midway)
-    is_stale = (records["flags"] & faults.GEOMETRY_STALE) != 0
-    stale = records[is_stale]
-    # A loaded machine may stall the scene thread for 20 ms on its own earlier on; what is
-    # checked here is the onset of the stale spell that the stall caused.
-    after = np.flatnonzero(is_stale & (records["tick"] >= stalled["tick"]))
-    assert len(after) > 0
-    onset = after[0]
-    while is_stale[onset - 1]:
-        onset -= 1
-    first, prior = records[onset], records[onset - 1]
-    assert np.linalg.norm(prior["force"]) > 0.5 and np.all(first["force"] == 0)
-    # Stale within the 20 ms bound plus the refresh that may still have been under way.
-    assert first["t_ns"] - stalled["at_ns"] <= 25e6
-    assert np.all(stale["force"] == 0)
+    records, _, _ = run(["driver.sim.script=press"], seconds=4.0, scene=wall(500.0), during=stall_midway)
+    held = records[records["tick"] >= PRESSED]
+    assert _pressing(held).all(), faults.describe(int(np.bitwise_or.reduce(held["flags"])))
+    assert not np.any(held["flags"] & faults.ZEROING)
+
+
+def test_the_force_holds_while_a_python_thread_holds_the_gil():
+    def hold_the_gil(server):
+        _at_tick(server, PRESSED + 200)
+        t0 = time.perf_counter()
+        sum(range(30_000_000))  # one C call: the interpreter never lets go of the GIL inside it
+        hold_the_gil.seconds = time.perf_counter() - t0
+
+    records, _, _ = run(["driver.sim.script=press"], seconds=4.0, scene=wall(500.0), during=hold_the_gil)
+    assert hold_the_gil.seconds > 0.1
+    held = records[records["tick"] >= PRESSED]
+    assert _pressing(held).all() and not np.any(held["flags"] & faults.ZEROING)
+
+
+def _swap_midway(scene_text, at=PRESSED + 200):
+    def swap(server):
+        _at_tick(server, at)
+        server.feed.swap(load_scene_text(scene_text, "<swap>", ROOT))
+        swap.version = server.feed.version
+        while server.feed.version == swap.version:
+            time.sleep(0.001)
+        swap.tick = int(server.control.i8[CT.ticks])  # the new scene is in, since a few ticks
+
+    return swap
+
+
+def test_reloading_the_scene_while_pressing_keeps_the_contact_and_the_force():
+    swap = _swap_midway(WALL.format(k=500.0))
+    records, _, _ = run(["driver.sim.script=press"], seconds=4.0, scene=wall(500.0), during=swap)
+    held = records[records["tick"] >= PRESSED]
+    assert _pressing(held).all(), faults.describe(int(np.bitwise_or.reduce(held["flags"])))
+    force = np.linalg.norm(held[held["flags"] & faults.SHUTDOWN == 0]["force"], axis=1)
+    assert np.abs(np.diff(force)).max() < 0.05  # no step at the swap: the proxy stayed on the surface
+
+
+def test_a_stiffer_scene_swapped_in_while_pressing_ramps_from_the_force_sent():
+    swap = _swap_midway(WALL.format(k=1000.0))
+    records, _, _ = run(["driver.sim.script=press", "driver.sim.press_force=1.0"], seconds=4.0, scene=wall(300.0), during=swap)
+    around = records[(records["tick"] >= swap.tick - 40) & (records["tick"] < swap.tick + 600)]
+    force = np.linalg.norm(around["force"], axis=1)
+    assert _pressing(around).all()
+    assert np.abs(np.diff(force)).max() < 0.05, "a kick at the swap"
+    assert np.any(around["flags"] & faults.RAMPING)
+
+
+def test_an_object_swapped_in_around_the_hand_pushes_nothing():
+    """The tip and the proxy both inside a solid that was not there: no force until the tip leaves
+    it (docs/rendering.md, "A new scene")."""
+    around = WALL.format(k=500.0).replace("position = [0.0, -0.05, -0.02]\nsize = [0.06, 0.04, 0.06]",
+                                          "position = [0.0, -0.03, -0.02]\nsize = [0.2, 0.2, 0.2]")
+    swap = _swap_midway(around)
+    records, _, _ = run(["driver.sim.script=press"], seconds=4.0, scene=wall(500.0), during=swap)
+    before = records[(records["tick"] >= PRESSED) & (records["tick"] < 2000)]
+    after = records[records["tick"] >= swap.tick]
+    assert _pressing(before).all()
+    assert np.all(after["force"] == 0) and np.all(after["object"] == -1)
 
 
 # --- the paper's experiments run to completion --------------------------------------------------

@@ -6,7 +6,7 @@ every thread (scene thread, exchange, loop, edge), a simulated hand rams each sc
 2. no felt pop-through: 2 mm or more beyond the surface under the limit, the force pushes out of
    the entry side (99.5 % of ticks, and never none at all), and the proxy never crosses a surface;
 3. above the limit the force is off only on the limit's ticks, and the proxy remembers its side;
-4. never ``geometry_exhausted``.
+4. the scene thread never takes the force away: no tick is zeroed for the geometry.
 
 Scenes: the shipped ones, and sheets, plates and V-grooves these tests generate with their own
 random tilts and sizes. Free space and crossings are judged with trimesh, not the server's code.
@@ -85,15 +85,15 @@ def test_rams_at_every_speed_hold_the_surface(name):
         assert r["deepest_m"] > 0.03 and r["deep_ticks"] > 300, what  # the hand did go through
         assert r["stranded_ticks"] == 0, what
         assert r["deep_pushed_share"] >= 0.995 and r["deep_without_force"] == 0, what
-        assert r["exhausted_ticks"] == 0, what
+        assert not np.any(records["flags"] & (faults.GEOMETRY_STALE | faults.GEOMETRY_EXHAUSTED)), what
         assert crossings(scene, entry, records) == [], what
         if speed > CONFIG.servo.max_velocity:
             assert r["velocity_limit_ticks"] > 0, what  # property 3 was exercised
 
 
-def test_after_a_stalled_scene_thread_the_free_proxy_catches_up_within_a_few_ticks():
-    """Property 4's fallback: the scene thread stalls while the hand sweeps 80 mm in free space, so
-    the cover is left behind; once it refreshes again, the proxy is back on the tip in a few ticks."""
+def test_a_stalled_scene_thread_leaves_the_proxy_on_the_tip_and_the_loop_on_every_object():
+    """Property 4: the scene thread stalls while the hand sweeps 80 mm in free space, so its cover
+    is left behind; the loop renders on every object meanwhile and the proxy never leaves the tip."""
     scene, entry = generated("plate")
     above = entry.point + 0.03 * entry.normal
     side = np.cross(entry.normal, [1.0, 0.0, 0.0])
@@ -110,13 +110,9 @@ def test_after_a_stalled_scene_thread_the_free_proxy_catches_up_within_a_few_tic
     server.wait(30)
     server.stop()
     rec = np.concatenate(batches)
-    stale = (rec["flags"] & faults.GEOMETRY_STALE) != 0
-    exhausted = (rec["flags"] & faults.GEOMETRY_EXHAUSTED) != 0
-    assert stale.any() and exhausted.any()
-    after = np.flatnonzero(stale)[-1] + 1  # the first tick on fresh geometry again
-    spell = np.flatnonzero(exhausted[after:])
-    assert len(spell) and spell[-1] < 10, spell  # caught up within 10 ticks (5 refreshes)
-    settled = rec[after + 10 :]
-    assert np.all(np.linalg.norm(settled["proxy"] - settled["x"], axis=1) < ram.ON_TIP)
-
-
+    wide = (rec["flags"] & faults.ALL_OBJECTS) != 0
+    assert wide[1000:1250].sum() > 100, "the sweep left the stalled cover"
+    assert not wide[-200:].any(), "back on the near objects once the thread refreshed"
+    assert not np.any(rec["flags"] & faults.ZEROING & ~faults.VELOCITY_LIMIT)
+    moving = rec[200:]
+    assert np.all(np.linalg.norm(moving["proxy"] - moving["x"], axis=1) < ram.ON_TIP)

@@ -132,9 +132,7 @@ def test_a_remote_force_reaches_the_rendered_force_and_expires():
 
 def test_scene_swap_mid_run_from_the_cli_keeps_the_loop_going():
     port = free_port()
-    # The CLI's process and the scene loader's start beside the server's threads on this 2-core
-    # machine; a 150 ms watchdog leaves them room, a stall beyond it still zeroes the force.
-    server, sink = server_with_bridge(port, "control.allow_remote=true", "servo.stale_geometry_ms=150")
+    server, sink = server_with_bridge(port, "control.allow_remote=true")
     server.start(duration_s=6.0)
     while server.control.i8[CT.ticks] < 2000:
         time.sleep(0.01)
@@ -147,7 +145,7 @@ def test_scene_swap_mid_run_from_the_cli_keeps_the_loop_going():
     assert server.scene.name == "thin_plate" and server.feed.version == 2
     rec = sink.records
     window = rec[(rec["tick"] > swapped_at - 500) & (rec["tick"] < swapped_at + 500)]
-    # Every tick ran, none zeroed by a fault; the swap only restarts the proxy and ramps in.
+    # Every tick ran, none zeroed by a fault: the loop never waits on the scene thread.
     assert np.all(np.diff(window["tick"]) == 1)
     zeroed = int(np.bitwise_or.reduce(window["flags"])) & (faults.ZEROING & ~faults.OVERRUN)
     assert not zeroed, faults.describe(zeroed)

@@ -8,7 +8,7 @@ and come back. The live server renders it in real time (``run_rams``); ``assess`
   the proxy off the tip. Free: on the entry side of the surface and ``CLEAR`` m from every surface;
 * deep: ticks 2 mm or more beyond the surface, under the velocity limit; the share whose force
   pushes out along the entry normal, and how many have no force at all;
-* exhausted: ticks flagged ``geometry_exhausted``.
+* all objects: ticks the loop rendered on every object, past the scene thread's cover.
 """
 
 from __future__ import annotations
@@ -172,10 +172,10 @@ def assess(records: np.ndarray, entry: Entry, clearance: np.ndarray) -> dict:
         "deep_pushed_share": float(pushed[deep].mean()) if deep.any() else 1.0,
         "deep_without_force": int(np.count_nonzero(deep & none)),
         "velocity_limit_ticks": int(np.count_nonzero(fast)),
-        "exhausted_ticks": int(np.count_nonzero(flags & faults.GEOMETRY_EXHAUSTED)),
+        "all_objects_ticks": int(np.count_nonzero(flags & faults.ALL_OBJECTS)),
     }
 
 
 def holds(result: dict) -> bool:
-    """Properties 1 and 2 of a ram: no stranding, deep ticks pushed back (99.5 %), never exhausted."""
-    return result["stranded_ticks"] == 0 and result["deep_pushed_share"] >= 0.995 and result["exhausted_ticks"] == 0
+    """Properties 1 and 2 of a ram: no stranding, deep ticks pushed back (99.5 %)."""
+    return result["stranded_ticks"] == 0 and result["deep_pushed_share"] >= 0.995

@@ -8,7 +8,7 @@ query, and the speed envelope of the live pipeline.
 * naive: ``trimesh.proximity.closest_point`` on the whole rock, the per-tick query a renderer
   without a tree would need, on the same points; and the ratio;
 * envelope: for each scene, the live server rammed at 0.5-3 m/s (``bench/ram.py``): the highest
-  hand speed at which no proxy strands, 99.5 % of deep ticks push back and nothing is exhausted;
+  hand speed at which no proxy strands and 99.5 % of deep ticks push back;
   the share pushed back at each speed, and the servo's compute p99 during the rams.
 """
 
@@ -32,12 +32,12 @@ ENVELOPE_SPEEDS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 
 
 @njit(cache=True, nogil=True)
-def _time_kernel(path, mesh, near, cover, max_slide, materials, effects, state, out, durations):
+def _time_kernel(path, mesh, near, max_slide, materials, effects, state, out, durations):
     ts = np.zeros(2, dtype=np.int64)
     vel = np.zeros(3)
     for i in range(path.shape[0]):
         t0 = monotonic_ns(ts)
-        rf.render(path[i], vel, mesh, near, near.shape[0], cover, max_slide, materials, effects, 0, state, out)
+        rf.render(path[i], vel, mesh, near, near.shape[0], max_slide, materials, effects, 0, state, out)
         durations[i] = monotonic_ns(ts) - t0
 
 
@@ -61,7 +61,7 @@ def kernel_cost(scene, obj: int, ticks: int = 20000) -> dict:
     state = rf.new_state(point + 0.001 * normal)
     out, durations = np.empty(rf.N_OUT), np.empty(ticks, dtype=np.int64)
     near = np.arange(len(scene.objects), dtype=np.int64)
-    args = (scene.mesh, near, np.array([*point, 0.05]), 0.003, scene.materials, scene.effects_array, state, out)
+    args = (scene.mesh, near, 0.003, scene.materials, scene.effects_array, state, out)
     _time_kernel(path[:10], *args, durations[:10])
     _time_kernel(path, *args, durations)
     return {"scene": scene.name, "triangles": int(len(scene.tris)), **_stats_ns(durations)}
@@ -109,7 +109,7 @@ def envelope(config, name: str, scene, entry: ram.Entry) -> dict:
         "deep_pushed_share": {f"{v:g}": r["deep_pushed_share"] for v, r in zip(ENVELOPE_SPEEDS, results)},
         "peak_tip_speed_m_s": {f"{v:g}": round(r["peak_tip_speed_m_s"], 3) for v, r in zip(ENVELOPE_SPEEDS, results)},
         "stranded_ticks": sum(r["stranded_ticks"] for r in results),
-        "exhausted_ticks": sum(r["exhausted_ticks"] for r in results),
+        "all_objects_ticks": sum(r["all_objects_ticks"] for r in results),
         "compute_p99_us": float(np.percentile(compute, 99)) / 1e3,
     }
 

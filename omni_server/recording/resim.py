@@ -1,12 +1,12 @@
 """Re-simulation: a recording's joint angles fed back through the servo kernel.
 
-The live loop's only inputs that do not come from the device are time-dependent: which cover it
-rendered in (the scene thread refreshes it when it can), the watchdogs' faults and a remote
-client's force. Each tick's record keeps all three (``geometry``, the ENVIRONMENT bits of
-``flags``, ``f_ext``), so the re-simulation rebuilds the very same cover, centred on its own proxy
-at the recorded source tick, and runs ``servo_tick`` on the same inputs. With the
-recorded scene and parameters the result equals the recording bit for bit; with another scene or
-``--set`` it shows what that change would have done to the same hand motion.
+The live loop's only inputs that do not come from the device are time-dependent: the watchdogs'
+faults and a remote client's force. Each tick's record keeps both (the ENVIRONMENT bits of
+``flags``, ``f_ext``), so the re-simulation runs ``servo_tick`` on the same inputs. Which objects
+the live loop rendered on (the scene thread's near ones, or every one) does not change a tick
+(rendering/force.py covered), so here the scene's every object serves. With the recorded scene
+and parameters the result equals the recording bit for bit; with another scene or ``--set`` it
+shows what that change would have done to the same hand motion.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from ..scene import load_scene, load_scene_text
 from ..servo.params import hold_to_limits, limits_in_force, material_limits, servo_arrays
 from ..servo import loop as L
 from ..servo import record as R
-from ..servo.shared import GEOMETRY_META, GM, RingArrays, SceneView
+from ..servo.shared import GEOMETRY_META, GM, RingArrays, SceneView, every_object
 from .reader import RecordingError, read
 from .writer import run_metadata
 
@@ -39,32 +39,20 @@ CHUNK = 20_000
 
 class Recorded(NamedTuple):
     """What a recording says of each tick's environment: ``env`` (N,) the ENVIRONMENT bits,
-    ``ext`` (N, 3) N the remote force, ``geometry`` (N,) the source tick of the cover."""
+    ``ext`` (N, 3) N the remote force."""
 
     env: np.ndarray
     ext: np.ndarray
-    geometry: np.ndarray
 
 
 @njit(cache=True, nogil=True)
-def resimulate(driver, arm, control, safety, ls, recorded, start_center, radius, scene, out, begin, end):
+def resimulate(driver, arm, control, safety, ls, recorded, scene, out, begin, end):
     """Run ticks begin..end-1 of a recording into rows of ``out`` (f8 and i8 views of the records).
 
-    ``recorded`` is the ticks' environment (Recorded); ``scene`` a SceneView whose meta
-    ``source`` says which cover it holds, its ``near`` all the scene's objects: a superset of
-    FCL's answer, which gives the same ticks. ``start_center`` (3,) m is the startup proxy,
-    ``radius`` m the cover's radius. The other arguments are servo_tick's.
+    ``recorded`` is the ticks' environment (Recorded); ``scene`` a SceneView whose ``near`` is
+    every object of the scene, in a cover without bound. The other arguments are servo_tick's.
     """
-    meta = scene.meta
     for tick in range(begin, end):
-        g = recorded.geometry[tick]
-        if g != meta.i8[GM.source]:
-            # The scene thread's cover, repeated: centred where this run's proxy was at tick g.
-            center = start_center if g < 0 else out.f8[g, R.C_PROXY : R.C_PROXY + 3]
-            none_yet = g == -2
-            meta.i8[GM.n_near], meta.i8[GM.version], meta.i8[GM.source] = 0 if none_yet else len(scene.near), 0 if none_yet else 1, g
-            meta.f8[GM.cover + COVER.center : GM.cover + COVER.center + 3] = center
-            meta.f8[GM.cover + COVER.radius] = 0.0 if none_yet else radius
         L.servo_tick(driver, arm, control, safety, ls, scene, tick, recorded.env[tick], recorded.ext[tick], out, tick)
 
 
@@ -130,7 +118,6 @@ class Resimulation:
         self.materials = limit_materials(self.scene.materials, *material_limits(device_limits))
         self.env = (rec["flags"] & L.ENVIRONMENT).astype(np.int64)
         self.ext = np.ascontiguousarray(rec["f_ext"])
-        self.geometry = np.ascontiguousarray(rec["geometry"])
         self.start_center = start_tip(self.metadata, self.path)
 
     def compile(self) -> float:
@@ -148,12 +135,15 @@ class Resimulation:
         out_f8 = raw.view(np.float64)
         scene, c, d = self.scene, self.config, self.driver
         meta = GEOMETRY_META.new()
-        meta.i8[GM.source] = -2
-        meta.i8[GM.n_objects], meta.i8[GM.n_effects] = len(scene.objects), len(scene.effects)
+        n_objects = len(scene.objects)
+        meta.i8[GM.n_near], meta.i8[GM.n_objects], meta.i8[GM.n_effects] = n_objects, n_objects, len(scene.effects)
+        meta.i8[GM.version], meta.i8[GM.source] = 1, -1
+        meta.f8[GM.cover + COVER.radius] = np.inf
         effects = np.zeros((max(1, len(scene.effects)), N_EFFECT))
         effects[: len(scene.effects)] = scene.effects_array
-        view = SceneView(meta, scene.mesh, np.arange(len(scene.objects), dtype=np.int64), self.materials, effects)
-        recorded = Recorded(self.env, self.ext, self.geometry)
+        every = every_object(n_objects)
+        view = SceneView(meta, scene.mesh, every, every, self.materials, effects)
+        recorded = Recorded(self.env, self.ext)
         ls = L.loop_state()
         chunk = CHUNK if speed is None else 100
         t_rec = (self.recorded["t_ns"] - self.recorded["t_ns"][0]) * 1e-9 if n else np.zeros(0)
@@ -162,8 +152,8 @@ class Resimulation:
             end = min(n, begin + chunk)
             if speed is not None and n:
                 time.sleep(max(0.0, t_rec[begin] / speed - (time.perf_counter() - start)))
-            resimulate(d.io, c.device.arm.params, self.control, self.safety, ls, recorded, self.start_center, c.scene.local_radius,
-                       view, RingArrays(out_f8, raw, np.zeros(1, dtype=np.int64)), begin, end)  # fmt: skip
+            resimulate(d.io, c.device.arm.params, self.control, self.safety, ls, recorded, view,
+                       RingArrays(out_f8, raw, np.zeros(1, dtype=np.int64)), begin, end)  # fmt: skip
             if progress is not None:
                 progress(end, n)
         # The clock's fields come from the recording: they describe when, not what.

@@ -5,9 +5,10 @@ surface and the tip, here F = k (proxy - tip) - b v_n, with the proxy from ``pro
 acts on the proxy (stick/slip): the tangential force is at most mu_s F_n while sticking and
 mu_d F_n while sliding.
 
-Arrays (see ``layout.py``): the scene ``mesh`` (bvh.Mesh) and ``objects[:n_objects]``, the
-objects complete within the sphere ``cover`` (layout.N_COVER,). ``state`` (N_STATE,) persists
-between ticks; ``out`` (N_OUT,) receives the result.
+Arrays (see ``layout.py``): the scene ``mesh`` (bvh.Mesh) and ``objects[:n_objects]``, every
+object with surface in the proxy's reach this tick (``covered`` says when the scene thread's near
+objects are enough). ``state`` (N_STATE,) persists between ticks; ``out`` (N_OUT,) receives the
+result.
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ from .bvh import first_crossing, nearest_on_object
 from .geometry import axpy, dot, norm, scale, sub, vec
 from .layout import (COVER, EF, EFFECT_MAGNET, EFFECT_SPRING, EFFECT_VISCOUS, MAT)
 from .proxy import MAX_CONSTRAINTS, solve_proxy
+
+#: Room (m) for the offsets the proxy takes besides its moves (SKIN, BACKOFF), and more.
+REACH_SLACK = 1e-6
 
 STATE = Layout("RenderState",
                f8("proxy", "the proxy (m)", 3),
@@ -77,31 +81,27 @@ def effects_force(goal, vel, effects, n_effects, mesh):
 
 
 @njit(cache=True, nogil=True)
-def render(goal_arr, vel_arr, mesh, objects, n_objects, cover, max_slide, materials, effects, n_effects, state, out):
-    """One tick. goal_arr: tip position (3,) m; vel_arr: tip velocity (3,) m/s; max_slide: the
-    farthest (m) the proxy may slide along surfaces this tick (proxy.solve_proxy).
+def covered(proxy, goal, max_slide, cover) -> bool:
+    """Whether everything the proxy can reach this tick lies in ``cover`` (layout.N_COVER,): the
+    ball around ``proxy`` (3,) m of radius |goal - proxy| + ``max_slide`` (m), which holds every
+    point ``proxy.solve_proxy`` visits, its friction's included. Then the objects complete in the
+    cover give the same tick as the whole scene, bit for bit (bvh.first_crossing)."""
+    c = (cover[COVER.center], cover[COVER.center + 1], cover[COVER.center + 2])
+    p = (proxy[0], proxy[1], proxy[2])
+    reach = norm(sub((goal[0], goal[1], goal[2]), p)) + max_slide + REACH_SLACK
+    return norm(sub(p, c)) + reach <= cover[COVER.radius]
 
-    Fails safe, with zero force and ``faults.GEOMETRY_EXHAUSTED``, when the proxy is outside the
-    cover, or when the cover keeps a free proxy from reaching the tip (the tip outran the scene
-    thread). The free proxy still goes as far as the cover lets it, so the next cover, centred on
-    it, reaches farther: it catches up by itself. In contact, a tip outside the cover is fine: the
-    proxy stays on the surface inside it.
-    """
+
+@njit(cache=True, nogil=True)
+def render(goal_arr, vel_arr, mesh, objects, n_objects, max_slide, materials, effects, n_effects, state, out):
+    """One tick. goal_arr: tip position (3,) m; vel_arr: tip velocity (3,) m/s; max_slide: the
+    farthest (m) the proxy may slide along surfaces this tick (proxy.solve_proxy)."""
     goal, vel = vec(goal_arr), vec(vel_arr)
     prev = (state[ST.proxy], state[ST.proxy + 1], state[ST.proxy + 2])
     out[:] = 0.0
     out[OUT.object] = -1.0
-    c, r = (cover[COVER.center], cover[COVER.center + 1], cover[COVER.center + 2]), cover[COVER.radius]
     constraints = np.empty((MAX_CONSTRAINTS, 5))
-    p, nact, clipped = prev, 0, True
-    if norm(sub(prev, c)) <= r:
-        p, nact, clipped = solve_proxy(prev, goal, mesh, objects, n_objects, c, r, max_slide, constraints)
-    if clipped and nact == 0:
-        state[ST.proxy], state[ST.proxy + 1], state[ST.proxy + 2] = p
-        out[OUT.proxy], out[OUT.proxy + 1], out[OUT.proxy + 2] = p
-        out[OUT.flags] = faults.GEOMETRY_EXHAUSTED
-        state[ST.contact] = 0.0
-        return
+    p, nact = solve_proxy(prev, goal, mesh, objects, n_objects, max_slide, constraints)
     f = (0.0, 0.0, 0.0)
     flags = 0
     if nact > 0:

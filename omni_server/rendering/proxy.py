@@ -6,15 +6,13 @@ becomes a constraint plane, offset by ``SKIN`` to the proxy's side; the next sub
 nearest the goal on the active planes. Constraints the goal no longer presses on are released, so
 the proxy slides off convex edges and settles into concave edges (two planes) and corners (three).
 
-The objects the loop is handed are complete only inside the cover, a sphere around where the
-proxy was at the last refresh, so no move leaves it: a move that would is cut at the sphere and
-reported. Every triangle of those objects is in the tree (``bvh.py``), so a move inside the cover
-sees every surface it would cross, however long it is.
+Every triangle of the objects it is handed is in their trees (``bvh.py``), so a move sees every
+surface of them it would cross, however long it is. The caller hands it every object with
+surface within the proxy's reach this tick (``force.covered``): all of them, or the scene
+thread's near ones when their cover holds that reach.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 from numba import njit
@@ -65,40 +63,24 @@ def _subgoal(goal, nx, ny, nz, d, tri, nact, fallback):
 
 
 @njit(cache=True, nogil=True)
-def clip_to_cover(p, target, c, r):
-    """The point farthest along p -> target still inside the sphere (c, r), p being inside.
-    Returns (point, clipped)."""
-    d = sub(target, p)
-    if norm(sub(target, c)) <= r:
-        return target, False
-    # Largest s in [0, 1] with |p + s d - c| = r.
-    pc = sub(p, c)
-    a2, b2, c2 = dot(d, d), dot(pc, d), dot(pc, pc) - r * r
-    s = (-b2 + math.sqrt(max(0.0, b2 * b2 - a2 * c2))) / a2
-    return axpy(min(1.0, max(0.0, s)), d, p), True
-
-
-@njit(cache=True, nogil=True)
-def solve_proxy(proxy, goal, mesh, objects, n_objects, cover_c, cover_r, max_slide, constraints):
+def solve_proxy(proxy, goal, mesh, objects, n_objects, max_slide, constraints):
     """Move the proxy toward the goal without crossing any triangle of ``objects[:n_objects]`` in
-    ``mesh`` (bvh.Mesh) and without leaving the cover sphere (cover_c 3-tuple, cover_r m), which
-    holds the proxy. Along surfaces it moves at most ``max_slide`` m: a tip far beyond a convex
+    ``mesh`` (bvh.Mesh). Along surfaces it moves at most ``max_slide`` m in all: a tip far beyond a convex
     object projects onto a tangent plane far away, and an unbounded slide would carry the proxy
     around the object in one tick, so it would forget the side the tip came in by.
 
     proxy, goal: 3-tuples (m). constraints: (MAX_CONSTRAINTS, 5) float64 output, one active
     plane per row: unit normal toward the free side (3), offset d with n . x = d (m), triangle index.
-    Returns (new proxy 3-tuple, number of active constraints, whether the cover cut a move short).
+    Every point it visits is within |goal - proxy| + max_slide (plus SKIN-sized offsets) of ``proxy``.
+    Returns (new proxy 3-tuple, number of active constraints).
     """
     nx, ny, nz, d = np.empty(4), np.empty(4), np.empty(4), np.empty(4)
     tri = np.empty(4, dtype=np.int64)
     p = proxy
     target = goal
     nact = 0
-    clipped = False
     budget = max_slide
     for _ in range(MAX_ITERATIONS):
-        target, clipped = clip_to_cover(p, target, cover_c, cover_r)
         if nact > 0:
             step = sub(target, p)
             length = norm(step)
@@ -108,10 +90,8 @@ def solve_proxy(proxy, goal, mesh, objects, n_objects, cover_c, cover_r, max_sli
         i, t, side = first_crossing(p, target, mesh, objects, n_objects)
         if i < 0:
             p = target
-            if not clipped and nact > 0:
-                free, clipped_free = clip_to_cover(p, goal, cover_c, cover_r)
-                if first_crossing(p, free, mesh, objects, n_objects)[0] < 0:
-                    p, nact, clipped = free, 0, clipped_free  # the goal is free again: release all
+            if nact > 0 and first_crossing(p, goal, mesh, objects, n_objects)[0] < 0:
+                p, nact = goal, 0  # the goal is free again: release all
             break
         n = (side * mesh.normals[i, 0], side * mesh.normals[i, 1], side * mesh.normals[i, 2])
         offset = dot(n, vec(mesh.tris[i, 0])) + SKIN
@@ -121,7 +101,6 @@ def solve_proxy(proxy, goal, mesh, objects, n_objects, cover_c, cover_r, max_sli
         step = sub(target, p)
         hit = axpy(max(0.0, t - BACKOFF / norm(step)), step, p)
         p = axpy(offset - dot(n, hit), n, hit)  # onto the offset plane, exactly
-        clipped = False  # stopped by a surface, not by the cover
         if nact == MAX_CONSTRAINTS:
             break  # pinned in a corner: stay at the crossing
         nx[nact], ny[nact], nz[nact], d[nact], tri[nact] = n[0], n[1], n[2], offset, i
@@ -130,4 +109,4 @@ def solve_proxy(proxy, goal, mesh, objects, n_objects, cover_c, cover_r, max_sli
     for c in range(nact):
         constraints[c, 0], constraints[c, 1], constraints[c, 2] = nx[c], ny[c], nz[c]
         constraints[c, 3], constraints[c, 4] = d[c], tri[c]
-    return p, nact, clipped
+    return p, nact

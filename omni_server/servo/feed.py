@@ -1,11 +1,13 @@
 """The scene thread: tells the loop which objects are near the proxy, and swaps scenes.
 
 Every refresh it reads where the loop's proxy last was, asks FCL which objects have surface within
-a margin of it (more than the tip can travel before the next refresh), and publishes them through
-the seqlock exchange. The loop holds each scene's whole mesh in one of two arena slots. A swap
-writes the new mesh into the slot the loop is not using (once the loop says it has left it) and
-then names it: the loop sees the new version on its next tick and restarts the proxy there,
-without missing a deadline.
+a margin of it, and publishes them with that sphere (the cover) through the seqlock exchange. The
+answer is a hint the loop's force never waits on: while the proxy's reach stays in the cover the
+loop renders on those objects, past it on every object, with the same result (a late refresh
+costs the loop a few microseconds, never the force). The loop holds each scene's whole mesh in one
+of two arena slots. A swap writes the new mesh into the slot the loop is not using (once the loop
+says it has left it) and then names it: the loop sees the new version on its next tick and keeps
+its proxy where it was, without missing a deadline.
 """
 
 from __future__ import annotations
@@ -113,8 +115,8 @@ class SceneFeed:
 
     def _run(self) -> None:
         next_t = time.monotonic()
-        # Not niced: the loop's watchdog (servo.stale_geometry_ms) is this thread's deadline, and at
-        # niceness 5 a remote swap beside two busy processes took 152 ms to publish.
+        # Not niced: at niceness 5 a remote swap beside two busy processes took 152 ms to publish,
+        # and a fresh cover keeps the loop on the few near objects.
         yield_to_servo(niceness=0)
         try:
             while not self._stop.is_set():
@@ -128,5 +130,5 @@ class SceneFeed:
                     time.sleep(delay)
                 else:
                     next_t = time.monotonic()
-        except BaseException as e:  # the loop flags the geometry stale; the shell reports this
+        except BaseException as e:  # the shell reports it and stops the server
             self.error = e

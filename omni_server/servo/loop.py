@@ -49,7 +49,6 @@ CONTROL = Layout("Control",
                  i8("spin_ns", "sleep mode: busy-wait this long before each deadline; >= period: pure busy-wait"),
                  i8("edge_heartbeat_ns", "the edge thread's last sign of life"),
                  i8("edge_timeout_ns", "0: not watched"),
-                 i8("stale_ns", "geometry words older than this are stale"),
                  i8("overrun_streak", "this many late ticks in a row is a fault"),
                  i8("passivity", "1: passivity controller on"),
                  f8("max_damping", "N s/m, bound of the passivity controller"),
@@ -73,7 +72,8 @@ EXIT_MAX_TICKS = 1
 EXIT_STOP = 2
 
 #: The environment's faults: the loop's watchdogs see them, the tick kernel only obeys them (and
-#: a re-simulation takes them from the recording).
+#: a re-simulation takes them from the recording). GEOMETRY_STALE is set only in recordings of
+#: versions whose loop waited on the scene thread; their re-simulation obeys it too.
 ENVIRONMENT = faults.GEOMETRY_STALE | faults.EDGE_DEAD | faults.OVERRUN | faults.SHUTDOWN
 
 #: Loop state carried from tick to tick, and the tick's working vectors.
@@ -122,7 +122,7 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
     # Each bundle is unpacked once: every read of an array out of a bundle costs its reference
     # count a round trip, and a tick reads these dozens of times.
     c_f8, c_i8 = control
-    meta, mesh, near, materials, effects = scene
+    meta, mesh, near, every, materials, effects = scene
     dt = c_i8[CT.period_ns] * 1e-9
     flags = env
 
@@ -152,30 +152,35 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
         rstate[rf.ST.proxy : rf.ST.proxy + 3] = x
 
     # 3. rendering on the scene mesh
-    if meta.i8[GM.version] != ls[LS.version]:
-        # A new scene: restart the proxy at the tip and ramp the force in, never a kick.
+    new_scene = meta.i8[GM.version] != ls[LS.version]
+    if new_scene:
+        # The proxy stays where it was: where the new scene has the same surface, the contact
+        # goes on (docs/rendering.md, "A new scene").
         ls[LS.version] = meta.i8[GM.version]
-        rstate[:] = 0.0
-        rstate[rf.ST.proxy : rf.ST.proxy + 3] = x
-        sstate[SS.gain] = 0.0
-    if env & faults.GEOMETRY_STALE:
-        rout[:] = 0.0
-        rout[rf.OUT.object] = -1.0
-        rout[rf.OUT.proxy : rf.OUT.proxy + 3] = rstate[rf.ST.proxy : rf.ST.proxy + 3]
-    else:
-        # The proxy slides no faster than a hand may move, and not at all while the tip is
-        # faster (its force is off then): it holds the side the tip came in by.
-        v_max = safety[SP.max_velocity]
-        max_slide = 0.0 if xdot[0] ** 2 + xdot[1] ** 2 + xdot[2] ** 2 > v_max * v_max else SLIDE_PERIODS * v_max * dt
-        rf.render(x, xdot, mesh, near, meta.i8[GM.n_near], meta.f8[GM.cover : GM.cover + N_COVER], max_slide,
-                  materials, effects, meta.i8[GM.n_effects], rstate, rout)  # fmt: skip
-        flags |= int(rout[rf.OUT.flags])
+        rstate[rf.ST.sliding] = rstate[rf.ST.contact] = 0.0
+    # The proxy slides no faster than a hand may move, and not at all while the tip is faster
+    # (its force is off then): it holds the side the tip came in by.
+    v_max = safety[SP.max_velocity]
+    max_slide = 0.0 if xdot[0] ** 2 + xdot[1] ** 2 + xdot[2] ** 2 > v_max * v_max else SLIDE_PERIODS * v_max * dt
+    # The scene thread's near objects serve while their cover holds the proxy's reach; past it
+    # (the thread is late, or the hand outran it) every object does, with the same result.
+    objects, n_objects = near, meta.i8[GM.n_near]
+    if not rf.covered(rstate[rf.ST.proxy : rf.ST.proxy + 3], x, max_slide, meta.f8[GM.cover : GM.cover + N_COVER]):
+        objects, n_objects = every, meta.i8[GM.n_objects]
+        flags |= faults.ALL_OBJECTS
+    rf.render(x, xdot, mesh, objects, n_objects, max_slide, materials, effects, meta.i8[GM.n_effects], rstate, rout)
+    flags |= int(rout[rf.OUT.flags])
 
     # 4. safety: remote force, passivity, then the safety kernel
     for i in range(3):
         force[i] = rout[rf.OUT.force + i] + ext[i]
     if c_i8[CT.passivity] != 0.0 and passivity_control(force, x, xdot, dt, c_f8[CT.max_damping], pstate) > 0.0:
         flags |= faults.PASSIVITY
+    if new_scene:
+        # Never a kick: the force starts from the last one sent and ramps to the new scene's.
+        sent, wanted = math.sqrt(safe_force[0] ** 2 + safe_force[1] ** 2 + safe_force[2] ** 2), math.sqrt(force[0] ** 2 + force[1] ** 2 + force[2] ** 2)
+        if wanted > sent:
+            sstate[SS.gain] = min(sstate[SS.gain], sent / wanted)
     flags = apply_safety(force, x, xdot, flags, safety, sstate, safe_force)
     passivity_applied(safe_force, pstate)
 
@@ -270,15 +275,12 @@ def loop_tick(args, lc, work, now):
     else:
         lc[LC.streak] = 0
 
-    exchanged, private, arena = geometry
+    exchanged, private, arena, every = geometry
     active = take_geometry(exchanged, private, lc[LC.active])
     lc[LC.active] = active
-    scene = scene_view(private, arena, active)
+    scene = scene_view(private, arena, every, active)
     meta_i8 = scene.meta.i8
     env = 0
-    stamp = meta_i8[GM.stamp_ns]
-    if stamp == 0 or now - stamp > c_i8[CT.stale_ns]:
-        env |= faults.GEOMETRY_STALE
     if c_i8[CT.edge_timeout_ns] > 0 and now - c_i8[CT.edge_heartbeat_ns] > c_i8[CT.edge_timeout_ns]:
         env |= faults.EDGE_DEAD
     if lc[LC.streak] >= c_i8[CT.overrun_streak]:

@@ -38,7 +38,6 @@ def servo_arrays(config: Config, pinned: bool = True) -> tuple[np.ndarray, np.nd
     ctl.i8[L.CT.period_ns] = period_ns
     ctl.i8[L.CT.spin_ns] = spin_ns(c, period_ns, pinned)
     ctl.i8[L.CT.edge_timeout_ns] = c.edge_timeout_ms * 1e6
-    ctl.i8[L.CT.stale_ns] = c.stale_geometry_ms * 1e6
     ctl.i8[L.CT.overrun_streak] = c.overrun_streak
     ctl.i8[L.CT.passivity] = 1.0 if c.passivity else 0.0
     ctl.f8[L.CT.max_damping] = config.device.max_damping

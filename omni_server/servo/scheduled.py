@@ -29,7 +29,7 @@ ARRAYS = ("driver.state", "driver.params", "driver.table", "arm",
           "shared.control.f8", "shared.control.i8", "shared.safety", "shared.feedback.f8", "shared.feedback.i8",
           *(f"geometry.{side}.{field}" for side in ("shared", "private")
             for field in ("meta.f8", "meta.i8", "near", "materials", "effects")),
-          *(f"geometry.arena.{field}" for field in Mesh._fields),
+          *(f"geometry.arena.{field}" for field in Mesh._fields), "geometry.every",
           "ring.f8", "ring.i8", "ring.head", "ls", "lc", "ts", "ext")  # fmt: skip
 #: Each array's entry by its path, dots as underscores: ``A.shared_control_f8``.
 A = namedtuple("Arrays", [path.replace(".", "_") for path in ARRAYS])(*range(len(ARRAYS)))
@@ -107,7 +107,8 @@ def scheduled_tick(user, stop):
                         A.geometry_private_materials, A.geometry_private_effects),
                  Mesh(_a4(t, A.geometry_arena_tris, f8), _a3(t, A.geometry_arena_normals, f8),
                       _a2(t, A.geometry_arena_tri_obj, np.int32), _a2(t, A.geometry_arena_two_sided, np.bool_),
-                      _a3(t, A.geometry_arena_lo, f8), _a3(t, A.geometry_arena_hi, f8), _a3(t, A.geometry_arena_trees, i8))),
+                      _a3(t, A.geometry_arena_lo, f8), _a3(t, A.geometry_arena_hi, f8), _a3(t, A.geometry_arena_trees, i8)),
+                 _a1(t, A.geometry_every, i8)),
         RingArrays(_a2(t, A.ring_f8, f8), _a2(t, A.ring_i8, i8), _a1(t, A.ring_head, i8)),
         _a1(t, A.ls, f8))  # fmt: skip
     lc, work = _a1(t, A.lc, i8), L.Scratch(_a1(t, A.ts, i8), _a1(t, A.ext, f8))

@@ -149,22 +149,31 @@ def geometry_slots(slots: int, max_objects: int, max_effects: int) -> GeometrySl
 
 class SceneView(NamedTuple):
     """What one tick renders: one slot's meta words (a Words row), the scene's whole mesh
-    (rendering/bvh.py), and the slot's near objects, materials and effects."""
+    (rendering/bvh.py), the slot's near objects, ``every`` object's index (0, 1, ...: at least
+    ``meta`` n_objects of them), and the slot's materials and effects."""
 
     meta: Words
     mesh: Mesh
     near: np.ndarray
+    every: np.ndarray
     materials: np.ndarray
     effects: np.ndarray
 
 
 class Geometry(NamedTuple):
     """The loop's view of the scene: the exchange's ``shared`` slot (written by the scene thread),
-    its two ``private`` slots, and the mesh arena's two slots (``MeshArena.slots``)."""
+    its two ``private`` slots, the mesh arena's two slots (``MeshArena.slots``) and ``every``
+    object's index (``every_object``)."""
 
     shared: GeometrySlots
     private: GeometrySlots
     arena: Mesh
+    every: np.ndarray
+
+
+def every_object(max_objects: int) -> np.ndarray:
+    """The indices 0 .. max_objects - 1 (int64): the object list that names the whole scene."""
+    return np.arange(max_objects, dtype=np.int64)
 
 
 class GeometryExchange:
@@ -213,12 +222,13 @@ def take_geometry(src, dst, active):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def scene_view(p, a, active):
+def scene_view(p, a, every, active):
     """The private slot ``active`` of ``p`` (GeometrySlots) and the slot of the arena ``a`` (a Mesh
     of slots) it names, as a SceneView."""
     slot = p.meta.i8[active, GM.slot]
     mesh = Mesh(a.tris[slot], a.normals[slot], a.tri_obj[slot], a.two_sided[slot], a.lo[slot], a.hi[slot], a.trees[slot])
-    return SceneView(Words(p.meta.f8[active], p.meta.i8[active]), mesh, p.near[active], p.materials[active], p.effects[active])
+    return SceneView(Words(p.meta.f8[active], p.meta.i8[active]), mesh, p.near[active], every, p.materials[active],
+                     p.effects[active])  # fmt: skip
 
 
 class MeshArena:
