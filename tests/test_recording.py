@@ -225,3 +225,27 @@ def test_mid_run_changes_are_kept_as_metadata_and_resimulation_warns_about_them(
     assert {"scene.1", "params.1"} <= set(metadata) and "wall" in metadata["scene.1"]["toml"]
     assert json.loads(metadata["params.1"]["json"])["max_force"] == 2.0
     assert len(Resimulation(path).warnings) == 2
+
+
+def test_the_scene_markers_decode_with_every_vertex_in_both_ros2_readers():
+    """The scene's MarkerArray is spliced (recording/ros2.py scene_meshes); rosbags and mcap_ros2
+    (from the definition text alone) read every field and every triangle's vertices back."""
+    from mcap_ros2._dynamic import generate_dynamic  # what mcap_ros2.decoder decodes with
+
+    from omni_server.recording import ros2
+
+    scene = load_scene(ROOT / "scenes" / "labyrinth.toml")
+    data = ros2.scene_meshes(123_456_789_000, scene)
+    name = "visualization_msgs/msg/MarkerArray"
+    decoders = [lambda b: ros2.STORE.deserialize_cdr(b, name),
+                lambda b: generate_dynamic(name, ros2.schema(name).decode())[name](b)]  # fmt: skip
+    for decode in decoders:
+        markers = decode(data).markers
+        assert len(markers) == len(scene.objects) + 1 and markers[0].action == 3  # DELETEALL first
+        for i, (obj, m) in enumerate(zip(scene.objects, markers[1:])):
+            expected = np.asarray(obj.mesh.vertices)[np.asarray(obj.mesh.faces)].reshape(-1, 3)
+            got = np.array([(p.x, p.y, p.z) for p in m.points])
+            assert m.ns == f"object/{obj.name}" and m.id == i and m.type == 11  # TRIANGLE_LIST
+            assert np.array_equal(got, expected)
+            assert m.header.stamp.sec == 123 and m.header.stamp.nanosec == 456_789_000
+            assert m.colors == [] and m.text == "" and m.mesh_use_embedded_materials is False

@@ -44,7 +44,7 @@ class Display:
         return "log", t_ns, ros2.serialize(ros2.log(t_ns + self.offset, level, text))
 
     def scene(self, t_ns: int, scene) -> Message:
-        return "scene", t_ns, ros2.serialize(ros2.scene_meshes(t_ns + self.offset, scene))
+        return "scene", t_ns, ros2.scene_meshes(t_ns + self.offset, scene)
 
     def messages(self, batch: np.ndarray, views: bool = True) -> list[Message]:
         """The display channels at the first tick of each display period (unless ``views`` is

@@ -151,17 +151,33 @@ def haptics(t_ns: int, rec, lifetime_ns: int, arm: kinematics.Arm):
     return T["visualization_msgs/msg/MarkerArray"](markers=markers)
 
 
-def scene_meshes(t_ns: int, scene):
+def scene_meshes(t_ns: int, scene) -> bytes:
     """Every object of ``scene`` as a triangle list, kept until the next scene replaces them (the
-    array starts by deleting what was there)."""
-    M = T["visualization_msgs/msg/Marker"]
-    markers = [_marker(t_ns, "", M.ARROW, action=M.DELETEALL)]
-    for i, obj in enumerate(scene.objects):
-        v, f = np.asarray(obj.mesh.vertices, dtype=float), np.asarray(obj.mesh.faces, dtype=np.int64)
-        grey = 0.45 + 0.4 * (i % 3) / 2
-        markers.append(_marker(t_ns, f"object/{obj.name}", M.TRIANGLE_LIST, points=v[f].reshape(-1, 3), color=(grey, grey, 0.5, 0.6), ident=i))
-    return T["visualization_msgs/msg/MarkerArray"](markers=markers)
+    array starts by deleting what was there), serialized.
 
+    rosbags builds and serializes a Point at a time: 14 s of GIL for a 330k-triangle scene, which
+    stalled every publisher. So each marker is serialized with one placeholder point, which then
+    gives way to the object's vertices as one array. CDR aligns a point to 8 bytes and a point is
+    24, so what follows the points keeps its alignment and its bytes."""
+    M = T["visualization_msgs/msg/Marker"]
+    markers, points = [_marker(t_ns, "", M.ARROW, action=M.DELETEALL)], []
+    for i, obj in enumerate(scene.objects):
+        v, f = np.asarray(obj.mesh.vertices, dtype="<f8"), np.asarray(obj.mesh.faces, dtype=np.int64)
+        grey = 0.45 + 0.4 * (i % 3) / 2
+        markers.append(_marker(t_ns, f"object/{obj.name}", M.TRIANGLE_LIST, points=[(*_PLACEHOLDER, i)], color=(grey, grey, 0.5, 0.6), ident=i))
+        points.append(v[f].reshape(-1, 3))
+    cdr = serialize(T["visualization_msgs/msg/MarkerArray"](markers=markers))
+    pieces, at = [], 0
+    for i, p in enumerate(points):
+        first = cdr.index(np.array(_PLACEHOLDER + (i,), dtype="<f8").tobytes(), at)
+        count = first - 4 if cdr[first - 4 : first] == b"\x01\x00\x00\x00" else first - 8  # 4 bytes of padding, or none
+        pieces += [cdr[at:count], np.uint32(len(p)).astype("<u4").tobytes(), cdr[count + 4 : first], p.tobytes()]
+        at = first + 24
+    return b"".join(pieces) + cdr[at:]
+
+
+#: The first two coordinates of each marker's placeholder point: values no scene has.
+_PLACEHOLDER = (-1.2345678901234567e300, 9.876543210987654e-300)
 
 def log(t_ns: int, level: str, message: str):
     return T["rcl_interfaces/msg/Log"](stamp=_time(t_ns), level=LEVELS[level], name="omni_server", msg=message, file="", function="", line=0)
