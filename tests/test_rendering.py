@@ -307,7 +307,7 @@ coordinate = st.floats(-0.02, 0.11)
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.tuples(coordinate, coordinate, st.floats(-0.03, 0.03)), st.tuples(st.floats(-0.03, 0.03), st.floats(-0.03, 0.03), st.floats(-0.03, 0.03)),
+@given(st.tuples(coordinate, coordinate, st.floats(-0.03, 0.03)), st.tuples(*[st.floats(-0.03, 0.03)] * 3),
        st.floats(0.0, 0.006), st.floats(0.002, 0.05), st.integers(0, 3))  # fmt: skip
 def test_objects_near_a_cover_that_holds_the_reach_give_the_tick_of_the_whole_scene(proxy, move, max_slide, radius, ticks):
     """The near objects, by trimesh's distance (an independent count), within a cover centred on

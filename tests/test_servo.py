@@ -148,7 +148,8 @@ PRESSED = 2000
 
 def _pressing(records):
     """Ticks in contact with the wall (object 0) with at least 0.5 N, or ramping out at the end."""
-    return ((records["object"] == 0) & (np.linalg.norm(records["force"], axis=1) > 0.5)) | (records["flags"] & faults.SHUTDOWN != 0)
+    touching = (records["object"] == 0) & (np.linalg.norm(records["force"], axis=1) > 0.5)
+    return touching | (records["flags"] & faults.SHUTDOWN != 0)
 
 
 def test_the_force_holds_while_the_scene_thread_is_stalled():

@@ -164,7 +164,8 @@ def scene_meshes(t_ns: int, scene) -> bytes:
     for i, obj in enumerate(scene.objects):
         v, f = np.asarray(obj.mesh.vertices, dtype="<f8"), np.asarray(obj.mesh.faces, dtype=np.int64)
         grey = 0.45 + 0.4 * (i % 3) / 2
-        markers.append(_marker(t_ns, f"object/{obj.name}", M.TRIANGLE_LIST, points=[(*_PLACEHOLDER, i)], color=(grey, grey, 0.5, 0.6), ident=i))
+        markers.append(_marker(t_ns, f"object/{obj.name}", M.TRIANGLE_LIST, points=[(*_PLACEHOLDER, i)], color=(grey, grey, 0.5, 0.6),
+                               ident=i))  # fmt: skip
         points.append(v[f].reshape(-1, 3))
     cdr = serialize(T["visualization_msgs/msg/MarkerArray"](markers=markers))
     pieces, at = [], 0

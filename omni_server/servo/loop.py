@@ -178,7 +178,8 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
         flags |= faults.PASSIVITY
     if new_scene:
         # Never a kick: the force starts from the last one sent and ramps to the new scene's.
-        sent, wanted = math.sqrt(safe_force[0] ** 2 + safe_force[1] ** 2 + safe_force[2] ** 2), math.sqrt(force[0] ** 2 + force[1] ** 2 + force[2] ** 2)
+        sent = math.sqrt(safe_force[0] ** 2 + safe_force[1] ** 2 + safe_force[2] ** 2)
+        wanted = math.sqrt(force[0] ** 2 + force[1] ** 2 + force[2] ** 2)
         if wanted > sent:
             sstate[SS.gain] = min(sstate[SS.gain], sent / wanted)
     flags = apply_safety(force, x, xdot, flags, safety, sstate, safe_force)
