@@ -49,7 +49,7 @@ class Playback:
         if not keep.any():
             raise RecordingError(path, f"no ticks between --from {t_from} and --to {t_to} (the recording lasts {t[-1]:.3f} s)")
         self.records = records[keep]
-        self.clock_offset_ns = int(metadata["omni_server"].get("clock_offset_ns", 0))  # the recorded run's wall clock
+        self.clock_offset_ns = int(metadata.get("omni_server", {}).get("clock_offset_ns", 0))  # the recorded run's wall clock
         self.notes = Notes()
         self.dropped_records = 0
         self.published = 0

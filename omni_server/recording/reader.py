@@ -2,19 +2,27 @@
 
 from __future__ import annotations
 
+import json
+import math
+import os
+import stat
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.reader import FOOTER_SIZE, MAGIC_SIZE, make_reader
 from mcap.records import Chunk
 from mcap.stream_reader import get_chunk_data_stream
 
 from .. import faults
+from ..bounded import excess
 from ..errors import OmniError
 from . import columns, ticks
+
+MAGIC = b"\x89MCAP0\r\n"
 
 
 class RecordingError(OmniError):
@@ -27,20 +35,33 @@ class RecordingError(OmniError):
         super().__init__(f"{path}: {reason}")
 
 
+def opened(path: Path) -> BinaryIO:
+    """``path`` opened to read, if it is a regular file: a FIFO would block its reader, a folder or
+    a device is no recording. Opened without blocking and checked once open, so nothing else can be
+    swapped in between."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except (OSError, ValueError) as e:  # ValueError: a NUL in the name
+        raise RecordingError(path, f"cannot open: {getattr(e, 'strerror', None) or e}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise RecordingError(path, "is not a regular file")
+    return open(fd, "rb")
+
+
 def read(path: str | Path):
     """(tick records, {topic: message count}, {metadata name: dict}) of a recording."""
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except OSError as e:
-        raise RecordingError(path, f"cannot open: {e.strerror}") from None
-    if size == 0:
-        raise RecordingError(path, "empty file")
-    with open(path, "rb") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
+    with opened(path) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise RecordingError(path, "empty file")
+        if f.read(len(MAGIC)) != MAGIC:
             raise RecordingError(path, "not an MCAP file (bad magic)")
         f.seek(0)
         try:
+            if size < 2 * MAGIC_SIZE + FOOTER_SIZE:
+                raise EOFError(f"{size} bytes, too few for an MCAP file's magic and footer")
             reader = make_reader(f)
             summary = reader.get_summary()
             if summary is None or summary.statistics is None:
@@ -48,33 +69,87 @@ def read(path: str | Path):
             channels = summary.channels
             counts = {channels[i].topic: n for i, n in summary.statistics.channel_message_counts.items()}
             # Only the tick channel is decoded: the display channels hold most of the messages.
-            tick = [c.id for c in channels.values() if c.message_encoding == ticks.MESSAGE_ENCODING
+            tick = [c for c in channels.values() if c.message_encoding == ticks.MESSAGE_ENCODING
                     and summary.schemas.get(c.schema_id) and summary.schemas[c.schema_id].name == ticks.SCHEMA_NAME]  # fmt: skip
             old = [c.topic for c in channels.values() if c.message_encoding == columns.MESSAGE_ENCODING]
+            if not (tick or old):
+                raise RecordingError(path, "holds no tick channel")
             if tick:
-                batches = _tick_messages(f, reader, summary, tick[0])
+                found = ticks.layout(summary.schemas[tick[0].schema_id].data)
+                batches = _tick_messages(f, reader, summary, tick[0].id, found)
             else:  # a recording from before the tick channel was a ROS 2 message
-                batches = [columns.decode(message.data) for _, _, message in reader.iter_messages(topics=old)] if old else []
+                batches = [columns.decode(message.data) for _, _, message in reader.iter_messages(topics=old)]
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        except ticks.UnknownLayout as e:
+            raise RecordingError(path, f"its {ticks.SCHEMA_NAME} definition is not one this version reads: {e}") from None
         except (McapError, ValueError, EOFError, KeyError, zstandard.ZstdError) as e:
             raise RecordingError(path, f"corrupt or truncated ({type(e).__name__}: {e}); if the recorder was killed, "
                                        f"`omni-server recover {path}` rewrites what is readable into a valid file") from None  # fmt: skip
-    if not batches:
-        raise RecordingError(path, "holds no tick channel")
-    return np.concatenate(batches), counts, metadata
+    if not sum(len(b) for b in batches):
+        raise RecordingError(path, "holds no ticks")
+    records = np.concatenate(batches)
+    _check_metadata(path, metadata)
+    return records, counts, metadata
 
 
-def _tick_messages(f, reader, summary, channel: int) -> list[np.ndarray]:
-    """The tick channel's records, chunk by chunk in file order (the order written)."""
+def _json_object(text: str) -> None:
+    if (why := excess(text)) is not None:
+        raise ValueError(f"not accepted as JSON: {why}")
+    try:
+        value = json.loads(text)
+    except ValueError:
+        raise ValueError("not JSON") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"a JSON {type(value).__name__}, not an object")
+
+
+def _rate(text: str) -> None:
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = math.nan
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError("not a rate in Hz")
+
+
+def _integer(text: str) -> None:
+    try:
+        int(text)
+    except ValueError:
+        raise ValueError("not an integer") from None
+
+
+#: The metadata values this version reads, each with how it is checked (raises ValueError): so
+#: that what reads them (info, replay, re-simulation, analyze) finds them whole, and a file with
+#: one of them broken is refused in one line.
+METADATA = {("config", "json"): _json_object, ("omni_server", "driver"): _json_object, ("omni_server", "rate_hz"): _rate,
+            ("omni_server", "clock_offset_ns"): _integer}  # fmt: skip
+
+
+def _check_metadata(path: Path, metadata: dict[str, dict[str, str]]) -> None:
+    for (name, key), check in METADATA.items():
+        text = metadata.get(name, {}).get(key)
+        if text is None:  # an older recording's, or none: each reader says what it needs
+            continue
+        try:
+            check(text)
+        except ValueError as e:
+            raise RecordingError(path, f"metadata {name}.{key} is broken: {e}") from None
+
+
+def _tick_messages(f, reader, summary, channel: int, found: np.dtype) -> list[np.ndarray]:
+    """The tick channel's records, chunk by chunk in file order (the order written); ``found``:
+    the layout of their messages (ticks.layout)."""
     if not summary.chunk_indexes:  # an unchunked file (another tool's): message by message
-        return [ticks.records_of(b"".join(m.data[len(ticks.CDR_LE) :] for _, c, m in reader.iter_messages(log_time_order=False) if c.id == channel))]
+        bodies = b"".join(m.data[len(ticks.CDR_LE) :] for _, c, m in reader.iter_messages(log_time_order=False) if c.id == channel)
+        return [ticks.records_of(bodies, found)]
     batches = []
     for index in sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset):
         if channel not in index.message_index_offsets:
             continue  # a chunk of display messages only
         f.seek(index.chunk_start_offset + 9)  # past the record's opcode and length
         stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(f)), validate_crc=True)
-        batches.append(ticks.scan_chunk(stream.read(size), channel))
+        batches.append(ticks.scan_chunk(stream.read(size), channel, found))
     return batches
 
 
