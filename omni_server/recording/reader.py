@@ -141,7 +141,8 @@ def _tick_messages(f, reader, summary, channel: int, found: np.dtype) -> list[np
     """The tick channel's records, chunk by chunk in file order (the order written); ``found``:
     the layout of their messages (ticks.layout)."""
     if not summary.chunk_indexes:  # an unchunked file (another tool's): message by message
-        bodies = b"".join(m.data[len(ticks.CDR_LE) :] for _, c, m in reader.iter_messages(log_time_order=False) if c.id == channel)
+        messages = reader.iter_messages(log_time_order=False)
+        bodies = b"".join(m.data[len(ticks.CDR_LE) :] for _, c, m in messages if c.id == channel)
         return [ticks.records_of(bodies, found)]
     batches = []
     for index in sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset):

@@ -26,7 +26,8 @@ def recover(path: str | Path, out: str | Path) -> dict:
         raise RecordingError(out, "recover writes a new file; give another output path")
     counts = {"messages": 0, "metadata": 0, "channels": 0}
     # Without blocking: a FIFO nobody reads fails at once (ENXIO) instead of waiting for good.
-    with opened(path) as src, open(os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NONBLOCK | os.O_CLOEXEC, 0o666), "wb") as dst:
+    fd_flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NONBLOCK | os.O_CLOEXEC
+    with opened(path) as src, open(os.open(out, fd_flags, 0o666), "wb") as dst:
         writer = Writer(dst, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         stopped = _copy(src, writer, counts)
         if not counts["messages"]:

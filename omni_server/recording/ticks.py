@@ -77,7 +77,8 @@ def layout(definition: bytes) -> np.dtype:
             raise UnknownLayout(f"field {reprlib.repr(name)} is defined twice")
         m = _SPEC.fullmatch(spec)
         if not m or m[1] not in PRIMITIVES:
-            raise UnknownLayout(f"field {reprlib.repr(name)} is of type {reprlib.repr(spec)}, not a number or fixed array of numbers")
+            why = "not a number or fixed array of numbers"
+            raise UnknownLayout(f"field {reprlib.repr(name)} is of type {reprlib.repr(spec)}, {why}")
         kind, count = np.dtype(PRIMITIVES[m[1]]), int(m[2] or 1)
         start = -(-end // kind.itemsize) * kind.itemsize
         names.append(name)
