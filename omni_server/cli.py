@@ -1,15 +1,19 @@
 """``omni-server``: the command line.
 
-Global options (``--config``, ``--set``) may stand before or after the command. Exit codes: 0
-success, 2 usage, and each ``OmniError`` subclass its own (see ``errors.py``).
+Global options (``--config``, ``--set``) may stand before or after the command: every ``--set``
+applies, in command-line order, and of two ``--config`` the later one. Exit codes: 0 success, 2
+usage, and each ``OmniError`` subclass its own (see ``errors.py``). Every error is one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import os
 import signal
+import stat
 import sys
 import time
 import warnings
@@ -19,21 +23,98 @@ from typing import Callable
 from . import __version__, drivers
 from .config import Config, ConfigWarning, load_config
 from .drivers.settings import OPERATORS, SCRIPTS
-from .errors import ConfigError, OmniError
+from .errors import ConfigError, OmniError, UsageError, describe
+
+#: The longest a run, an echo or a soak may be told to last (s): 116 days, and far from where a
+#: tick count or a deadline in ns overflows.
+MAX_SECONDS = 1e7
 
 
-def _common(parser: argparse.ArgumentParser, suppress: bool) -> None:
-    default = argparse.SUPPRESS if suppress else None
-    parser.add_argument("--config", metavar="PATH", default=default, help="config TOML file (default: built-in defaults, as in config.toml)")
+def _common(parser: argparse.ArgumentParser, prefix: str) -> None:
+    """--config and --set, into ``prefix``config and ``prefix``overrides: the command's own dests,
+    since a subcommand's values would replace the ones given before it (``_merge_common``)."""
+    parser.add_argument("--config", metavar="PATH", dest=f"{prefix}config",
+                        help="config TOML file (default: built-in defaults, as in config.toml); of two, the later")  # fmt: skip
     parser.add_argument(
-        "--set", metavar="KEY=VALUE", action="append", dest="overrides", default=argparse.SUPPRESS if suppress else [],
-        help="override one config value, e.g. --set device.max_force=2.0 (repeatable)",
+        "--set", metavar="KEY=VALUE", action="append", dest=f"{prefix}overrides", default=[],
+        help="override one config value, e.g. --set device.max_force=2.0 (repeatable; in order, the later wins)",
     )  # fmt: skip
+
+
+def _merge_common(args) -> None:
+    """The --config and --set given before the command and after it, as one: every --set in
+    command-line order, and the later --config."""
+    args.overrides = [*args.overrides, *args.command_overrides]
+    args.config = args.command_config or args.config
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line, like every other error (argparse prints the whole usage first)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _number(kind: type, low: float = -math.inf, high: float = math.inf, *, above: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite ``kind`` from ``low`` (excluded if ``above``) to ``high``."""
+    what = "an integer" if kind is int else "a finite number"
+    bounds = []
+    if low > -math.inf:
+        bounds.append(f"{'>' if above else '>='} {low:g}")
+    if high < math.inf:
+        bounds.append(f"<= {high:g}")
+    rule = " ".join([what, *bounds[:1], *(f"and {b}" for b in bounds[1:])])
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not (math.isfinite(value) and (value > low if above else value >= low) and value <= high):
+            raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+        return value
+
+    return parse
+
+
+SECONDS = _number(float, 0.0, MAX_SECONDS, above=True)
+#: The finest workspace grid per joint axis: its cube of configurations (10^6 here, 0.4 GB) is sampled at once.
+MAX_GRID = 101
+#: The fastest replay: far beyond what a subscriber or a re-simulation keeps up with.
+MAX_SPEED = 1e6
+#: How long echo waits for the server's liveliness token before it says nobody is there (s).
+ALIVE_WAIT_S = 5.0
+
+
+def _output_file(argument: str, path) -> Path:
+    """``path`` as a file to write: refused if it is a folder, a FIFO (opening one to write blocks
+    until somebody reads it) or a socket. A character device (/dev/null, /dev/full) writes as a
+    file does; a path that cannot be looked up is left for the writer to say why."""
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return path
+    if not (stat.S_ISREG(mode) or stat.S_ISCHR(mode)):
+        raise UsageError(argument, path, "is a folder, FIFO or socket, not a file to write")
+    return path
+
+
+@contextlib.contextmanager
+def _writing(argument: str, path):
+    """An OSError while writing the output ``path`` (given as ``argument``) as one line."""
+    try:
+        yield
+    except OSError as e:
+        raise UsageError(argument, path, f"cannot be written: {e.strerror or describe(e)}") from None
 
 
 def _cmd_workspace(config: Config, args) -> int:
     from .analysis import workspace
 
+    if args.out and Path(args.out).suffix.lower() != ".png":  # checked before the sampling, which takes a while
+        raise UsageError("--out", args.out, "must name a .png file")
+    out = args.out and _output_file("--out", args.out)
     arm = config.device.arm
     summary = workspace.summarize(arm, n=args.grid)
     lo, hi = summary.bbox_min, summary.bbox_max
@@ -44,8 +125,10 @@ def _cmd_workspace(config: Config, args) -> int:
         f"near a singularity: {100 * summary.near_singular_joint_fraction:.1f} % of joint space, "
         f"{100 * summary.near_singular_volume_fraction:.2f} % of Cartesian volume"
     )
-    if args.out:
-        print(f"wrote {workspace.plot(arm, summary, args.out)}")
+    if out:
+        with _writing("--out", out):
+            written = workspace.plot(arm, summary, out)
+        print(f"wrote {written}")
     if args.json:
         print(json.dumps(summary.as_dict()))
     return 0
@@ -121,6 +204,10 @@ EXIT_RECORDING_STOPPED = 10
 def _cmd_run(config: Config, args) -> int:
     from .server import Server
 
+    record = None
+    if args.record is not None:  # checked before anything starts
+        default = Path(config.recording.directory) / time.strftime("omni-%Y%m%d-%H%M%S.mcap")
+        record = _output_file("--record", args.record or default)
     server = Server(config, config_dir=Path(args.config).resolve().parent if args.config else None)
     if config.zenoh.enabled:
         from .transport.bridge import open_bridge
@@ -129,11 +216,10 @@ def _cmd_run(config: Config, args) -> int:
     if config.foxglove.enabled:
         server.attach(_view(server, config), interval_s=1.0 / config.foxglove.display_hz)
     recorder = None
-    if args.record is not None:
+    if record is not None:
         from .recording.writer import Recorder
 
-        path = args.record or str(Path(config.recording.directory) / time.strftime("omni-%Y%m%d-%H%M%S.mcap"))
-        recorder = Recorder(server, path)
+        recorder = Recorder(server, record)
         server.add_service(recorder)
     summary = run_in_foreground(server, duration_s=args.duration, launched=args.launched)
     if recorder is not None:
@@ -184,10 +270,22 @@ def _view(host, config: Config):
 def _client(config: Config, args):
     import zenoh
 
+    from .transport.bridge import zenoh_reason
+
+    given = args.zenoh_config
+    if given and os.path.exists(given) and not os.path.isfile(given):  # zenoh would wait on a FIFO for good
+        raise ConfigError(given, "--zenoh-config", "is not a regular file")
     try:
         return _open_client(config, args)
     except zenoh.ZError as e:  # refused at login, or nobody there
-        raise ConfigError("zenoh", "--zenoh-config" if args.zenoh_config else "--connect", f"no session with the server: {e}") from None
+        raise ConfigError("zenoh", _looked_up(config, args)[0], f"no session with the server: {zenoh_reason(e)}") from None
+
+
+def _looked_up(config: Config, args) -> tuple[str, str]:
+    """The option that says where a client looks for the server, and where that is."""
+    if args.connect or not args.zenoh_config:
+        return "--connect", args.connect or _endpoint(config)
+    return "--zenoh-config", args.zenoh_config
 
 
 def _open_client(config: Config, args):
@@ -196,14 +294,25 @@ def _open_client(config: Config, args):
     zc = config.zenoh
     if args.zenoh_config:  # the client's own json5 file: its login, and its endpoints unless --connect
         return Client(args.connect, zc.prefix, zc.device, config_file=args.zenoh_config)
-    connect = args.connect or (zc.connect[0] if zc.connect else zc.listen[0])
-    return Client(connect, zc.prefix, zc.device)
+    return Client(args.connect or _endpoint(config), zc.prefix, zc.device)
+
+
+def _endpoint(config: Config) -> str:
+    """Where a client finds the server by default: the router it connects to, else where it listens."""
+    zc = config.zenoh
+    if not (zc.connect or zc.listen):
+        raise ConfigError("zenoh", "--connect", "[zenoh] connect and listen are empty, so name the server's endpoint")
+    return zc.connect[0] if zc.connect else zc.listen[0]
 
 
 def _cmd_echo(config: Config, args) -> int:
     from .transport import wire
 
     with _client(config, args) as client:
+        # A peer's session opens with nobody there: without this, echo would wait in silence.
+        if not client.wait_alive(ALIVE_WAIT_S):
+            option, where = _looked_up(config, args)
+            raise ConfigError("zenoh", option, f"no server is alive at {where} (none answered within {ALIVE_WAIT_S:g} s)")
         key = client.key[args.topic]
         every = 1.0 / args.rate if args.rate else 0.0
         last = [0.0]
@@ -268,15 +377,19 @@ def _cmd_recover(config: Config, args) -> int:
     from .recording.recover import recover
 
     path = Path(args.file)
-    out = args.out or path.with_name(path.stem + ".recovered.mcap")
-    print(json.dumps(recover(path, out)))
+    out = _output_file("--out", args.out or path.with_name(path.stem + ".recovered.mcap"))
+    with _writing("--out", out):
+        result = recover(path, out)
+    print(json.dumps(result))
     return 0
 
 
 def _cmd_analyze(config: Config, args) -> int:
     from .analysis.recording import analyze
 
-    print(json.dumps(analyze(args.file, Path(args.out)), indent=2))
+    with _writing("--out", args.out):
+        summary = analyze(args.file, Path(args.out))
+    print(json.dumps(summary, indent=2))
     return 0
 
 
@@ -288,7 +401,8 @@ def _cmd_replay(config: Config, args) -> int:
     from .recording.playback import Playback
     from .transport.bridge import open_bridge
 
-    playback = Playback(args.file, config.zenoh, speed=args.speed or 1.0, t_from=args.t_from, t_to=args.t_to)
+    speed = 1.0 if args.speed is None else args.speed
+    playback = Playback(args.file, config.zenoh, speed=speed, t_from=args.t_from, t_to=args.t_to)
     sinks = [open_bridge(playback, config.zenoh, replay=True)] if config.zenoh.enabled or not config.foxglove.enabled else []
     if config.foxglove.enabled:
         sinks.append(_view(playback, config))
@@ -323,6 +437,7 @@ def _resimulate(args) -> int:
     from .recording.resim import Resimulation, compare
     from .recording.writer import write_records
 
+    record = args.record and _output_file("--record", args.record)
     resim = Resimulation(args.file, scene_path=args.scene, overrides=args.overrides)
     for warning in resim.warnings:
         print(f"omni-server: warning: {warning}", file=sys.stderr)
@@ -335,8 +450,8 @@ def _resimulate(args) -> int:
     duration = len(recorded) / resim.config.servo.rate_hz  # s of recording
     result = {"file": args.file, "scene": resim.scene.name, **compare(recorded, out), "compile_seconds": compile_seconds,
               "seconds": seconds, "real_time_factor": duration / seconds if seconds > 0 else None}  # fmt: skip
-    if args.record:
-        ticks = write_records(args.record, out, resim.output_metadata(), resim.scene, f"re-simulated from {args.file}")
+    if record:
+        ticks = write_records(record, out, resim.output_metadata(), resim.scene, f"re-simulated from {args.file}")
         result["recording"] = {"path": args.record, "ticks": ticks}
     print(json.dumps(result))
     return 0
@@ -352,14 +467,14 @@ def _cmd_bench(config: Config, args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .bench import BENCHMARKS
 
-    parser = argparse.ArgumentParser(prog="omni-server", description="Real-time haptic rendering server for the PHANToM OMNI / Geomagic Touch.")
+    parser = _Parser(prog="omni-server", description="Real-time haptic rendering server for the PHANToM OMNI / Geomagic Touch.")
     parser.add_argument("--version", action="version", version=f"omni-server {__version__}")
-    _common(parser, suppress=False)
+    _common(parser, "")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     ws = commands.add_parser("workspace", help="map the reachable workspace and its manipulability (paper section VI)")
     ws.add_argument("--out", default="workspace.png", help="PNG to write (default: %(default)s); '' for none")
-    ws.add_argument("--grid", type=int, default=41, help="samples per joint axis (default: %(default)s)")
+    ws.add_argument("--grid", type=_number(int, 2, MAX_GRID), default=41, help="samples per joint axis (default: %(default)s)")
     ws.add_argument("--json", action="store_true", help="also print the summary as JSON")
     ws.set_defaults(handler=_cmd_workspace)
 
@@ -369,7 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--script", help=f"sim operator script: {', '.join(SCRIPTS)} (sets driver.sim.script)")
     run.add_argument("--operator", help=f"sim operator: {' or '.join(OPERATORS)} (sets driver.sim.operator)")
     run.add_argument("--rate", type=float, help="servo rate in Hz, 500 to 4000 (sets servo.rate_hz)")
-    run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    run.add_argument("--duration", type=SECONDS, metavar="S",
+                     help=f"stop after S seconds, at most {MAX_SECONDS:g} (default: until SIGINT/SIGTERM)")  # fmt: skip
     run.add_argument("--record", nargs="?", const="", metavar="PATH", help="record every tick to MCAP (default path: [recording] directory)")
     run.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
                      help="serve the live view to Foxglove (default: [foxglove], ws://127.0.0.1:8765)")  # fmt: skip
@@ -386,13 +502,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     echo = client_command("echo", "print a topic's messages, decoded", _cmd_echo)
     echo.add_argument("topic", nargs="?", default="state", choices=[t for t in TOPICS if not t.startswith("cmd")])
-    echo.add_argument("--rate", type=float, default=2.0, help="print at most this often (Hz; 0: every message)")
-    echo.add_argument("--duration", type=float, help="stop after S seconds")
-    echo.add_argument("--count", type=int, help="stop after N messages")
+    echo.add_argument("--rate", type=_number(float, 0.0, 1e6), default=2.0, help="print at most this often (Hz; 0: all)")
+    echo.add_argument("--duration", type=SECONDS, metavar="S", help="stop after S seconds")
+    echo.add_argument("--count", type=_number(int, 1), metavar="N", help="stop after N messages")
     sf = client_command("send-force", "add a force to the rendered force for a while", _cmd_send_force)
     for axis in ("fx", "fy", "fz"):
-        sf.add_argument(axis, type=float, help=f"{axis[1]} component (N)")
-    sf.add_argument("--ttl", type=float, default=0.5, help="how long it lasts (s)")
+        sf.add_argument(axis, type=_number(float), help=f"{axis[1]} component (N)")
+    sf.add_argument("--ttl", type=SECONDS, default=0.5, help="how long it lasts (s)")
     ls = client_command("load-scene", "replace the running server's scene", _cmd_load_scene)
     ls.add_argument("file", help="scene TOML file")
 
@@ -402,10 +518,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = commands.add_parser("replay", help="republish a recording over zenoh as if live, or re-simulate it (--resimulate)")
     rp.add_argument("file", help="MCAP recording")
-    rp.add_argument("--speed", type=float, help="playback speed (default 1); with --resimulate at most this times real time (default: flat out)")
+    rp.add_argument("--speed", type=_number(float, 0.0, MAX_SPEED, above=True),
+                    help="playback speed (default 1); with --resimulate at most this times real time (default: flat out)")
     rp.add_argument("--loop", action="store_true", help="start over at the end, until SIGINT")
-    rp.add_argument("--from", dest="t_from", type=float, metavar="S", help="start S seconds into the recording")
-    rp.add_argument("--to", dest="t_to", type=float, metavar="S", help="stop S seconds into the recording")
+    rp.add_argument("--from", dest="t_from", type=_number(float), metavar="S", help="start S seconds into the recording")
+    rp.add_argument("--to", dest="t_to", type=_number(float), metavar="S", help="stop S seconds into the recording")
     rp.add_argument("--resimulate", action="store_true", help="feed the recorded joint angles through the servo kernel again")
     rp.add_argument("--scene", help="with --resimulate: use this scene TOML instead of the recorded one")
     rp.add_argument("--record", metavar="OUT", help="with --resimulate: record the re-simulated ticks to OUT")
@@ -429,12 +546,12 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--load", action="store_true", help="servo, zenoh: also run beside two busy processes, and beside a memory- and IO-heavy one")
     be.add_argument("--driver", choices=drivers.names(), default="sim",
                     help="servo: 'openhaptics' times the real device's own scheduler instead")  # fmt: skip
-    be.add_argument("--seconds", type=float, help="soak: how long to run after the warm-up (default 120)")
+    be.add_argument("--seconds", type=SECONDS, help="soak: how long to run after the warm-up (default 120)")
     be.add_argument("--record", action="store_true", help="soak: record to a temporary file meanwhile")
     be.set_defaults(handler=_cmd_bench)
 
     for sub in commands.choices.values():
-        _common(sub, suppress=True)
+        _common(sub, "command_")
     return parser
 
 
@@ -454,6 +571,7 @@ def _config_warnings_as_lines(shown):
 def main(argv: list[str] | None = None) -> int:
     launched = time.perf_counter()
     args = build_parser().parse_args(argv)
+    _merge_common(args)
     args.launched = launched
     # Config warnings come from any config loaded while the command runs: the one given here, or
     # a recording's (replay --resimulate).

@@ -29,6 +29,17 @@ class ConfigError(OmniError):
         return (type(self), (self.source, self.key, self.reason))
 
 
+class UsageError(OmniError):
+    """A command-line argument that cannot be used as given (an output that is a folder or a FIFO,
+    a folder that cannot be made): names the argument, its value and why. Exit 2, as argparse's."""
+
+    exit_code = 2
+
+    def __init__(self, argument: str, value, reason: str):
+        self.argument, self.value, self.reason = argument, str(value), reason
+        super().__init__(f"{argument} {value}: {reason}")
+
+
 class UnreachableError(OmniError):
     """A Cartesian point has no admissible joint configuration (inverse kinematics)."""
 
