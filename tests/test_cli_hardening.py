@@ -135,7 +135,8 @@ def test_what_is_no_recording_is_refused_in_one_line(files):
     assert not (files["dir"] / "eight.recover").exists()  # a failed recover leaves no empty file
 
 
-@pytest.mark.parametrize("edit, reason", [
+#: Edits of a recording's metadata (record, key, value; None: the key left out) and what a replay says.
+EDITS = [
     (("config", "json", "[1"), "metadata config.json is broken: not JSON"),
     (("config", "json", "[" * 100_000 + "]" * 100_000), "metadata config.json is broken: not accepted as JSON: nested more"),
     (("config", "json", "[1, 2]"), "metadata config.json is broken: a JSON list, not an object"),
@@ -144,20 +145,22 @@ def test_what_is_no_recording_is_refused_in_one_line(files):
     (("omni_server", "clock_offset_ns", "abc"), "metadata omni_server.clock_offset_ns is broken: not an integer"),
     (("omni_server", "rate_hz", "abc"), "metadata omni_server.rate_hz is broken: not a rate in Hz"),
     (("omni_server", "rate_hz", "nan"), "metadata omni_server.rate_hz is broken: not a rate in Hz"),
-])  # fmt: skip
-def test_a_replay_of_edited_metadata_says_what_is_wrong(files, tmp_path, edit, reason):
-    # Were KeyError, ValueError, RecursionError and AttributeError tracebacks (or a replay of nonsense).
-    name, key, value = edit
-    out = tmp_path / "edited.mcap"
+]  # fmt: skip
 
-    def edited(record, data):
-        if record == name:
-            data.pop(key) if value is None else data.update({key: value})
-        return data
 
-    copy_recording(files["rec"], out, metadata=edited)
-    line = one_line(run_cli("replay", out, "--set", "zenoh.enabled=false"), RecordingError.exit_code)
-    assert line.startswith(f"omni-server: error: {out}: {reason}"), line
+def test_a_replay_of_edited_metadata_says_what_is_wrong(files, tmp_path):
+    # Were KeyError, ValueError, RecursionError and AttributeError tracebacks, or a replay of nonsense.
+    for i, ((name, key, value), reason) in enumerate(EDITS):
+        out = tmp_path / f"edited{i}.mcap"
+
+        def edited(record, data):
+            if record == name:
+                data.pop(key) if value is None else data.update({key: value})
+            return data
+
+        copy_recording(files["rec"], out, metadata=edited)
+        line = one_line(run_cli("replay", out, "--set", "zenoh.enabled=false", timeout=TIMEOUT), RecordingError.exit_code)
+        assert line.startswith(f"omni-server: error: {out}: {reason}"), line
 
 
 def test_a_replay_without_the_run_metadata_plays(files, tmp_path):
