@@ -15,18 +15,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import reprlib
+import stat
+import sys
 import tomllib
 import typing
 import warnings
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from . import drivers
 from .device import MODELS, DeviceModel
-from .bounded import excess
+from .bounded import MAX_DEPTH, excess
 from .drivers.settings import OpenHapticsSettings, SimSettings
-from .errors import ConfigError
+from .errors import ConfigError, describe
 from .kinematics import Arm
 from .setting import setting
 
@@ -62,7 +67,8 @@ class DeviceConfig:
     @staticmethod
     def defaults_for(table: dict) -> dict:
         """A model's nominal limits are the defaults of the fields the table leaves out."""
-        m = MODELS.get(table.get("model", "omni"))
+        model = table.get("model", "omni")
+        m = MODELS.get(model) if isinstance(model, str) else None  # a wrong type is refused with the field
         if m is None:
             return {}
         return {"max_force": m.max_force, "max_stiffness": m.max_stiffness, "max_damping": m.max_damping,
@@ -213,6 +219,138 @@ class Config:
     foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
 
 
+# --- what a user gives: files, TOML text, numbers; and how errors quote it back -----------------
+
+#: The most characters of a user's value or key an error quotes: enough to recognise it, and a
+#: refusal stays one short line whatever was sent.
+QUOTE_CHARS = 80
+
+
+class _Short(reprlib.Repr):
+    def repr_int(self, x, level):
+        # repr() raises past 4,300 digits, which a TOML hex literal reaches in 3,600 characters.
+        return repr(x) if x.bit_length() <= 64 else f"<an integer of {x.bit_length()} bits>"
+
+
+_SHORT = _Short()
+_SHORT.maxstring = _SHORT.maxother = QUOTE_CHARS
+
+
+def clipped(text: str) -> str:
+    """``text`` as one line of at most QUOTE_CHARS characters, for an error."""
+    text = " ".join(text.split())
+    return text if len(text) <= QUOTE_CHARS else text[: QUOTE_CHARS - 3] + "..."
+
+
+def shown(value) -> str:
+    """repr(value) of a value a user gave, at most QUOTE_CHARS characters, for an error line."""
+    return clipped(_SHORT.repr(value))
+
+
+def finite_number(value, refuse: Callable[[str], Exception]) -> float:
+    """A TOML number (not a bool) as a finite float, else ``refuse(reason)`` is raised."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise refuse(f"must be a number, got {shown(value)}")
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond any float
+        number = math.inf
+    if not math.isfinite(number):
+        raise refuse(f"must be finite, got {shown(value)}")
+    return number
+
+
+#: The largest config or scene file read (bytes): far beyond any real one.
+MAX_TOML_BYTES = 16_000_000
+
+#: What a path may be instead of a regular file, each refused unread: a FIFO blocks its reader
+#: until somebody writes, a device may never end.
+_NOT_REGULAR = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"),
+                (stat.S_ISCHR, "a device"), (stat.S_ISBLK, "a device"))  # fmt: skip
+
+
+def read_regular(path, fail: Callable[[str], Exception], max_bytes: int, bound: str) -> bytes:
+    """The bytes of the regular file ``path``, at most ``max_bytes`` (``bound`` says whose limit).
+
+    Anything else is refused: checked before it is opened, then opened without blocking and checked
+    again (it may have been swapped meanwhile). Each refusal is ``fail(reason)``, raised; a reason
+    never repeats the path, so a remote scene learns nothing of the server's file system.
+    """
+
+    def checked(st: os.stat_result) -> None:
+        if not stat.S_ISREG(st.st_mode):
+            kind = next((name for test, name in _NOT_REGULAR if test(st.st_mode)), "not a file")
+            raise fail(f"is {kind}, not a regular file")
+        if st.st_size > max_bytes:
+            raise fail(f"is {st.st_size / 1e6:.1f} MB, more than the {max_bytes / 1e6:g} MB {bound}")
+
+    try:
+        checked(os.stat(path))
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise fail("not found") from None
+    except (OSError, ValueError) as e:  # ValueError: a NUL in the name
+        raise fail(f"cannot be read: {getattr(e, 'strerror', None) or describe(e)}") from None
+    with open(fd, "rb") as f:
+        checked(os.fstat(fd))
+        # In pieces, up to one past the bound: the file may grow meanwhile, and /proc's say size 0.
+        chunks, size = [], 0
+        while size <= max_bytes and (chunk := f.read(1 << 20)):
+            chunks.append(chunk)
+            size += len(chunk)
+    if size > max_bytes:
+        raise fail(f"is more than the {max_bytes / 1e6:g} MB {bound}")
+    return b"".join(chunks)
+
+
+def read_text(path, fail: Callable[[str], Exception]) -> str:
+    """A config or scene file's text: a regular file (``read_regular``) of UTF-8."""
+    data = read_regular(path, fail, MAX_TOML_BYTES, "a TOML file may be")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise fail(f"is not UTF-8 text: byte {e.start} (line {line}) is 0x{data[e.start]:02x}") from None
+
+
+def toml_table(text: str, fail: Callable[[str], Exception], *, lenient: bool = False) -> dict | None:
+    """TOML ``text`` (a config, a ``--set`` value, a scene) as its table, within ``bounded``'s limits.
+
+    The limits are checked on the text, then on the table: a dotted key nests without brackets,
+    and a string can hide brackets from the text's scan. Every failure is ``fail(reason)``, raised,
+    with tomllib's line where it gives one. ``lenient``: None for text that is not TOML (a
+    ``--set`` value, then read as text); the limits still hold.
+    """
+    if (why := excess(text)) is not None:
+        raise fail(f"not accepted as TOML: {why}")
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        if lenient:
+            return None
+        raise fail(f"not valid TOML: {e}") from None
+    except RecursionError:
+        raise fail(f"not accepted as TOML: nested more than {MAX_DEPTH} deep") from None
+    except ValueError:  # tomllib's only other one: int() past Python's int_max_str_digits
+        raise fail(f"not accepted as TOML: an integer of more than {sys.get_int_max_str_digits()} digits") from None
+    if _nested_deeper(table, MAX_DEPTH):
+        raise fail(f"not accepted as TOML: nested more than {MAX_DEPTH} deep")
+    return table
+
+
+def _nested_deeper(table: dict, limit: int) -> bool:
+    """Whether tables and arrays nest more than ``limit`` deep in ``table`` (walked without
+    recursion: that is what it guards)."""
+    stack = [(table, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > limit:
+            return True
+        items = node.values() if isinstance(node, dict) else node
+        stack.extend((v, depth + 1) for v in items if isinstance(v, (dict, list)))
+    return False
+
+
 # --------------------------------------------------------------------------------------------
 
 
@@ -222,17 +360,8 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
         source, table = DEFAULTS_SOURCE, {}
     else:
         source = str(path)
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-            if (why := excess(text)) is not None:
-                raise ConfigError(source, "", f"not accepted as TOML: {why}")
-            table = tomllib.loads(text)
-        except FileNotFoundError:
-            raise ConfigError(source, "", "file not found") from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise ConfigError(source, "", f"cannot read: {e}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(source, "", f"not valid TOML: {e}") from None
+        fail = partial(ConfigError, source, "")
+        table = toml_table(read_text(path, lambda why: fail(f"file {why}")), fail)
     return config_from_table(table, source, overrides)
 
 
@@ -260,14 +389,9 @@ def parse_override(item: str) -> tuple[str, Any]:
     key, sep, text = item.partition("=")
     key = key.strip()
     if not sep or not key or any(not part for part in key.split(".")):
-        raise ConfigError(SET_SOURCE, item, "expected KEY=VALUE with a dotted key, e.g. device.max_force=2.0")
-    if (why := excess(text)) is not None:
-        raise ConfigError(SET_SOURCE, key, f"not accepted: {why}")
-    try:
-        value = tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = text.strip()
-    return key, value
+        raise ConfigError(SET_SOURCE, clipped(item), "expected KEY=VALUE with a dotted key, e.g. device.max_force=2.0")
+    table = toml_table(f"v = {text}", partial(ConfigError, SET_SOURCE, clipped(key)), lenient=True)
+    return key, text.strip() if table is None else table["v"]
 
 
 #: Keys of an older layout -> where they are now. Before each driver had its own table, ``[driver]``
@@ -360,7 +484,7 @@ def _set_dotted(table: dict, key: str, value) -> None:
     for i, part in enumerate(parents):
         node = node.setdefault(part, {})
         if not isinstance(node, dict):
-            raise ConfigError(SET_SOURCE, ".".join(parents[: i + 1]), "is a value, not a table")
+            raise ConfigError(SET_SOURCE, clipped(".".join(parents[: i + 1])), "is a value, not a table")
     node[leaf] = value
 
 
@@ -374,7 +498,7 @@ def _build(cls, table, prefix: str, source_of):
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for key in table:
         if key not in fields:
-            raise ConfigError(source_of(dotted(key)), dotted(key), f"unknown key (expected one of: {', '.join(fields)})")
+            raise ConfigError(source_of(dotted(key)), clipped(dotted(key)), f"unknown key (expected one of: {', '.join(fields)})")
     defaults = cls.defaults_for(table) if hasattr(cls, "defaults_for") else {}
     values = {}
     for name, f in fields.items():
@@ -401,34 +525,30 @@ def _coerce(value, kind, meta, key: str, source: str):
     if origin is tuple and typing.get_args(kind)[-1] is Ellipsis:
         item = typing.get_args(kind)[0]
         if not isinstance(value, (list, tuple)):
-            fail(f"must be a list, got {value!r}")
+            fail(f"must be a list, got {shown(value)}")
         return tuple(_coerce(v, item, {}, key, source) for v in value)
     if origin is tuple:
         items = typing.get_args(kind)
         if not isinstance(value, (list, tuple)) or len(value) != len(items):
-            fail(f"must be a list of {len(items)} numbers, got {value!r}")
+            fail(f"must be a list of {len(items)} numbers, got {shown(value)}")
         return tuple(_coerce(v, t, {}, key, source) for v, t in zip(value, items))
     if kind is bool:
         if not isinstance(value, bool):
-            fail(f"must be true or false, got {value!r}")
+            fail(f"must be true or false, got {shown(value)}")
     elif kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            fail(f"must be an integer, got {value!r}")
+            fail(f"must be an integer, got {shown(value)}")
     elif kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            fail(f"must be a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            fail(f"must be finite, got {value!r}")
+        value = finite_number(value, partial(ConfigError, source, key))
     elif kind is str:
         if not isinstance(value, str):
-            fail(f"must be a string, got {value!r}")
+            fail(f"must be a string, got {shown(value)}")
     if meta.get("choices") is not None and value not in meta["choices"]:
-        fail(f"must be one of {', '.join(map(repr, meta['choices']))}, got {value!r}")
+        fail(f"must be one of {', '.join(map(repr, meta['choices']))}, got {shown(value)}")
     if meta.get("gt") is not None and not value > meta["gt"]:
-        fail(f"must be greater than {meta['gt']}, got {value!r}")
+        fail(f"must be greater than {meta['gt']}, got {shown(value)}")
     if meta.get("ge") is not None and not value >= meta["ge"]:
-        fail(f"must be at least {meta['ge']}, got {value!r}")
+        fail(f"must be at least {meta['ge']}, got {shown(value)}")
     if meta.get("le") is not None and not value <= meta["le"]:
-        fail(f"must be at most {meta['le']}, got {value!r}")
+        fail(f"must be at most {meta['le']}, got {shown(value)}")
     return value

@@ -10,15 +10,14 @@ import dataclasses
 import pickle
 import subprocess
 import sys
-import tomllib
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from ..bounded import excess
-from ..config import DeviceConfig
+from ..config import DeviceConfig, clipped, read_text, toml_table
 from ..errors import SceneError
 from ..rendering import layout
 from ..rendering.bvh import Mesh
@@ -97,12 +96,7 @@ class Scene:
 def load_scene(path: str | Path, device: DeviceConfig | None = None, limits: SceneLimits = SceneLimits()) -> Scene:
     """Read a scene file; mesh paths are relative to its folder."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SceneError(str(path), None, None, "scene file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise SceneError(str(path), None, None, f"cannot read: {e}") from None
+    text = read_text(path, lambda why: SceneError(str(path), None, None, f"scene file {why}"))
     return load_scene_text(text, str(path), path.parent, device, limits=limits)
 
 
@@ -124,7 +118,7 @@ def load_scene_apart(text: str, source: str, base_dir: Path, device: DeviceConfi
     child = subprocess.run([sys.executable, "-c", APART.format(niceness=LOADER_NICENESS)], input=args, capture_output=True, timeout=600)
     if child.returncode != 0 or not child.stdout:
         last = (child.stderr.decode(errors="replace").strip().splitlines() or ["no output"])[-1]
-        raise SceneError(source, None, None, f"the scene loader failed: {last}")
+        raise SceneError(source, None, None, f"the scene loader failed: {clipped(last)}")
     kind, value = pickle.loads(child.stdout)
     if kind == "error":
         raise value
@@ -136,15 +130,10 @@ def read_scene_text(text: str, source: str, device: DeviceConfig, *, allow_unsaf
     """Everything of a scene that is checked without reading a mesh: (head, object specs, effects,
     effect rows). Cheap, so a server checks a remote scene with it before anything costly."""
     fail = schema.failer(source)
-    if (why := excess(text)) is not None:
-        raise SceneError(source, None, None, f"not accepted as TOML: {why}")
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(source, None, None, f"not valid TOML: {e}") from None
+    doc = toml_table(text, partial(fail, None))
     for key in doc:
         if key not in TOP_LEVEL:
-            raise fail(key, f"unknown key (expected one of: {', '.join(TOP_LEVEL)})")
+            raise fail(clipped(key), f"unknown key (expected one of: {', '.join(TOP_LEVEL)})")
     head = schema.read(doc.get("scene", {}), schema.SCENE, fail, {}, "scene.")
     if head["allow_unsafe_stiffness"] and not allow_unsafe:
         raise fail("scene.allow_unsafe_stiffness", "may not be set here: this server does not let a remote scene lift the "
@@ -169,7 +158,7 @@ def read_scene_text(text: str, source: str, device: DeviceConfig, *, allow_unsaf
     rows = []
     for i, e in enumerate(effects, 1):
         if e.object is not None and e.object not in index:
-            raise SceneError(source, i, "object", f"unknown object {e.object!r} (objects: {', '.join(index)})", item="effect")
+            raise SceneError(source, i, "object", f"unknown object {e.object!r} (objects: {clipped(', '.join(index))})", item="effect")
         rows.append(e.row(index.get(e.object, -1)))
 
     return head, specs, effects, rows

@@ -8,7 +8,6 @@ problem into a ``SceneError`` naming the file, the object and the dotted field.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Callable
@@ -16,6 +15,7 @@ from typing import Any, Callable
 import numpy as np
 from trimesh import transformations as tf
 
+from ..config import clipped, finite_number, shown
 from ..errors import SceneError
 from ..rendering import layout
 
@@ -42,11 +42,7 @@ MAX_FRICTION = 5.0
 
 def number(*, gt: float | None = None, ge: float | None = None, le: float | None = None) -> Callable[[Any], float]:
     def parse(v):
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise Invalid(f"must be a number, got {v!r}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise Invalid(f"must be finite, got {v!r}")
+        v = finite_number(v, Invalid)
         if gt is not None and not v > gt:
             raise Invalid(f"must be greater than {gt:g}, got {v:g}")
         if ge is not None and not v >= ge:
@@ -63,7 +59,7 @@ def vector(n: int, **bounds) -> Callable[[Any], np.ndarray]:
 
     def parse(v):
         if not isinstance(v, list) or len(v) != n:
-            raise Invalid(f"must be a list of {n} numbers, got {v!r}")
+            raise Invalid(f"must be a list of {n} numbers, got {shown(v)}")
         return np.array([item(x) for x in v])
 
     return parse
@@ -74,7 +70,7 @@ def instance(kind: type, words: str) -> Callable[[Any], Any]:
 
     def parse(v):
         if not isinstance(v, kind):
-            raise Invalid(f"must be {words}, got {v!r}")
+            raise Invalid(f"must be {words}, got {shown(v)}")
         return v
 
     return parse
@@ -91,10 +87,36 @@ def text(v) -> str:
     return v
 
 
+#: The longest name of a scene or an object: a label, quoted whole in every error about it.
+MAX_LABEL = 64
+
+
+def label(v) -> str:
+    if len(text(v)) > MAX_LABEL:
+        raise Invalid(f"must be at most {MAX_LABEL} characters, got {shown(v)} ({len(v)} characters)")
+    return v
+
+
+#: The longest mesh file name, in UTF-8 bytes: per folder or file name (Linux's NAME_MAX), in all.
+MAX_NAME_PART, MAX_PATH = 255, 1024
+
+
+def file_name(v) -> str:
+    """A mesh's file name, within what a file system takes: past it, a name is refused here
+    rather than by the operating system."""
+    raw = text(v).encode("utf-8")
+    if b"\0" in raw:
+        raise Invalid(f"must not hold a NUL character, got {shown(v)}")
+    if len(raw) > MAX_PATH or any(len(part) > MAX_NAME_PART for part in raw.split(b"/")):
+        raise Invalid(f"must be at most {MAX_PATH} bytes long, {MAX_NAME_PART} per name between slashes, "
+                      f"got {shown(v)} ({len(raw)} bytes)")  # fmt: skip
+    return v
+
+
 def type_of(*options: str) -> Callable[[Any], str]:
     def parse(v):
         if v not in options:
-            raise Invalid(f"unknown type {v!r} (expected one of: {', '.join(options)})")
+            raise Invalid(f"unknown type {shown(v)} (expected one of: {', '.join(options)})")
         return v
 
     return parse
@@ -110,7 +132,7 @@ def scale(v) -> np.ndarray:
     """A number or [sx, sy, sz], each within MIN_SCALE..MAX_SCALE -> (3,)."""
     s = _positive3(v if isinstance(v, list) else [v] * 3)
     if np.any(s > MAX_SCALE) or np.any(s < MIN_SCALE):
-        raise Invalid(f"must be within {MIN_SCALE:g} and {MAX_SCALE:g}, got {v!r}")
+        raise Invalid(f"must be within {MIN_SCALE:g} and {MAX_SCALE:g}, got {shown(v)}")
     return s
 
 
@@ -127,21 +149,21 @@ def quaternion(v) -> np.ndarray:
 def points(v) -> np.ndarray:
     """A non-empty list of [x, y, z] (m) -> (K, 3)."""
     if not isinstance(v, list) or not v:
-        raise Invalid(f"must be a non-empty list of [x, y, z] points, got {v!r}")
+        raise Invalid(f"must be a non-empty list of [x, y, z] points, got {shown(v)}")
     return np.array([vector(3)(p) for p in v])
 
 
 # --- schemas ---------------------------------------------------------------------------------
 
 SCENE = {
-    "name": Field(text, None),
+    "name": Field(label, None),
     "description": Field(string, ""),
     "allow_unsafe_stiffness": Field(flag, False),
     "waypoints": Field(points, None),
 }
 
 SHAPES = {
-    "mesh": {"mesh": Field(text)},
+    "mesh": {"mesh": Field(file_name)},
     "box": {"size": Field(vector(3, gt=0.0))},
     "sphere": {"radius": Field(number(gt=0.0))},
     "cylinder": {"radius": Field(number(gt=0.0)), "height": Field(number(gt=0.0))},
@@ -149,7 +171,7 @@ SHAPES = {
 }
 
 OBJECT = {
-    "name": Field(text),
+    "name": Field(label),
     "type": Field(type_of(*SHAPES)),
     "position": Field(vector(3), np.zeros(3)),
     "rpy": Field(vector(3), None),
@@ -173,7 +195,7 @@ EFFECTS = {
         "stiffness": Field(number(gt=0.0), limit="max_stiffness"),
     },
     "magnet": {
-        "object": Field(text),
+        "object": Field(label),
         "radius": Field(number(gt=0.0)),
         "stiffness": Field(number(gt=0.0), limit="max_stiffness"),
     },
@@ -278,7 +300,7 @@ def read(table, schema: dict[str, Field], fail: Fail, limits: dict, prefix: str 
         raise fail(prefix.rstrip(".") or None, f"must be a table, got {type(table).__name__}")
     for key in table:
         if key not in schema:
-            raise fail(prefix + key, f"unknown key (expected one of: {', '.join(schema)})")
+            raise fail(prefix + clipped(key), f"unknown key (expected one of: {', '.join(schema)})")
     return {key: value(table, key, f, fail, limits, prefix, lift) for key, f in schema.items()}
 
 
@@ -294,7 +316,7 @@ def read_typed(table, common: dict, kinds: dict, fail: Fail, limits: dict) -> tu
 def read_object(table, index: int, source: str, limits: dict) -> ObjectSpec:
     """Check one ``[[object]]`` table; ``index`` is its 1-based position, used when it has no name."""
     name = table.get("name") if isinstance(table, dict) else None
-    fail = failer(source, name if isinstance(name, str) and name else index)
+    fail = failer(source, name if isinstance(name, str) and 0 < len(name) <= MAX_LABEL else index)
     kind, v = read_typed(table, OBJECT, SHAPES, fail, limits)
     m = read_material(v["material"], fail, limits, "material.")
     if v["rpy"] is not None and v["quaternion"] is not None:
