@@ -23,7 +23,7 @@ from typing import Callable
 from . import __version__, drivers
 from .config import Config, ConfigWarning, load_config
 from .drivers.settings import OPERATORS, SCRIPTS
-from .errors import ConfigError, OmniError, UsageError, describe
+from .errors import ConfigError, OmniError, SceneError, UsageError, describe
 
 #: The longest a run, an echo or a soak may be told to last (s): 116 days, and far from where a
 #: tick count or a deadline in ns overflows.
@@ -357,11 +357,11 @@ def _cmd_send_force(config: Config, args) -> int:
 
 
 def _cmd_load_scene(config: Config, args) -> int:
+    from .config import read_text
+
+    # Read as `run --scene` reads a scene (a regular file of UTF-8), before any session opens.
+    text = read_text(args.file, lambda why: SceneError(args.file, None, None, f"scene file {why}"))
     with _client(config, args) as client:
-        try:
-            text = Path(args.file).read_text(encoding="utf-8")
-        except OSError as e:
-            raise ConfigError(args.file, "", f"cannot read: {e}") from None
         print(json.dumps(client.load_scene(text)))
     return 0
 

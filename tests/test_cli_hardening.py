@@ -44,8 +44,9 @@ def files(tmp_path_factory):
     (d / "folder").mkdir()
     os.mkfifo(d / "fifo")
     os.mkfifo(d / "fifo.png")
+    (d / "latin1.toml").write_bytes('name = "caf\xe9"\n'.encode("latin-1"))
     return {"rec": rec, "eight": d / "eight.mcap", "empty": d / "empty.mcap", "folder": d / "folder", "fifo": d / "fifo",
-            "fifo.png": d / "fifo.png", "missing": d / "missing.mcap", "dir": d}  # fmt: skip
+            "fifo.png": d / "fifo.png", "latin1": d / "latin1.toml", "missing": d / "missing.mcap", "dir": d}  # fmt: skip
 
 
 def copy_recording(src, dst, metadata=lambda name, data: data, tick_schema=None, tick_body=None) -> None:
@@ -220,6 +221,12 @@ def test_echo_with_no_server_there_says_so():
     assert line == "omni-server: error: zenoh: --connect: no server is alive at tcp/127.0.0.1:1 (none answered within 5 s)"
 
 
+def test_load_scene_reads_the_file_first_and_names_the_byte_that_is_not_utf8(files):
+    # Was a UnicodeDecodeError traceback, after a session had been opened.
+    line = one_line(run_cli("load-scene", files["latin1"], "--connect", "tcp/127.0.0.1:1"), SceneError.exit_code)
+    assert line.startswith(f"omni-server: error: {files['latin1']}: scene file is not UTF-8") and "byte 11" in line, line
+
+
 def test_what_is_not_a_regular_file_is_refused_at_once(files):
     # Each of these waited for good on the FIFO, or was a traceback (a folder, a missing one, /proc).
     fifo, folder, rec = files["fifo"], files["folder"], files["rec"]
@@ -277,6 +284,10 @@ def test_fuzzed_arguments_are_one_line_with_a_documented_code(files, tmp_path):
         (("send-force", "0", "1e999", "0", *nobody), usage, "fy"),
         (("send-force", "0", "0", "0", "--ttl", "0", *nobody), usage, "--ttl"),
         (("send-force", "0", "0", "0", "--ttl", "inf", *nobody), usage, "--ttl"),
+        (("load-scene", missing, *nobody), scene, str(missing)),
+        (("load-scene", folder, *nobody), scene, str(folder)),
+        (("load-scene", fifo, *nobody), scene, str(fifo)),
+        (("load-scene", "/dev/zero", *nobody), scene, "/dev/zero"),
         (("info", "/dev/null"), recording, "/dev/null"),
         (("info", "/dev/zero"), recording, "/dev/zero"),
         (("info", "x" * 5000), recording, "x" * 100),
