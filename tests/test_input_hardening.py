@@ -3,8 +3,11 @@ a hang or a server path: config files, --set values, scene files (local and remo
 
 import json
 import os
+import struct
+import time
 
 import pytest
+import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -246,3 +249,89 @@ def test_fuzzed_scene_values_are_taken_or_refused_as_scene(tmp_path_factory, obj
         load_scene_text(text, "<t>", tmp_path_factory.getbasetemp(), limits=LIMITS)
     except SceneError as e:
         assert "\n" not in str(e) and len(str(e)) < 600
+
+
+# --- meshes: linked files, regular files only, names as given ---------------------------------
+
+
+def glb(header: dict, binary: bytes = b"") -> bytes:
+    """A GLB file of a glTF ``header`` and an optional binary chunk."""
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
+    if binary:
+        binary += b"\0" * (-len(binary) % 4)
+        chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks
+
+
+def box_glb() -> tuple[dict, bytes]:
+    """(header, binary chunk) of a 12-triangle box exported by trimesh."""
+    data = trimesh.creation.box(extents=[0.01] * 3).export(file_type="glb")
+    (length,) = struct.unpack_from("<I", data, 12)
+    return json.loads(data[20 : 20 + length]), data[20 + length + 8 :]
+
+
+def test_a_mesh_that_names_another_file_is_refused_without_reading_it(tmp_path):
+    header, binary = box_glb()
+    with open(tmp_path / "big.bin", "wb") as f:  # 3 GB that take no disk: read, they would take 3 GB of memory
+        f.truncate(3 << 30)
+    header["buffers"] = [{"uri": "big.bin", "byteLength": header["buffers"][0]["byteLength"]}]
+    (tmp_path / "linked.glb").write_bytes(glb(header))
+    (tmp_path / "s.toml").write_text(mesh_scene("linked.glb"))
+    why = "object 'm': field 'mesh': 'linked.glb' names another file, 'big.bin': a mesh must be one self-contained file"
+    t0 = time.monotonic()
+    for source, load in ((tmp_path / "s.toml", lambda: load_scene(tmp_path / "s.toml", limits=LIMITS)),
+                         ("<remote>", lambda: load_scene_apart(mesh_scene("linked.glb"), "<remote>", tmp_path, DeviceConfig(),
+                                                               confined=True, limits=LIMITS))):  # fmt: skip
+        with pytest.raises(SceneError) as e:
+            load()
+        assert str(e.value) == f"{source}: {why}"
+    assert time.monotonic() - t0 < 30.0
+    # An OBJ's material file is never opened: this one is a FIFO, which would hang its reader.
+    os.mkfifo(tmp_path / "box.mtl")
+    (tmp_path / "box.obj").write_text("mtllib box.mtl\nusemtl red\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    assert len(load_scene_text(mesh_scene("box.obj"), "<t>", tmp_path, limits=LIMITS).tris) == 4
+
+
+def test_a_small_glb_cannot_ask_for_more_than_the_limits(tmp_path):
+    # Sized so that without the checks this fails on its message, not by taking the machine's memory.
+    limits = SceneLimits(max_triangles=100_000, max_mesh_bytes=4_000_000)
+    header, binary = box_glb()
+    zeros = json.loads(json.dumps(header))
+    for a in zeros["accessors"]:  # no bytes behind them: trimesh makes zeros, as many as they say (300 M: 14 GB)
+        del a["bufferView"]
+        a["count"] = 200_000 * (3 if a["type"] == "SCALAR" else 1)
+    (tmp_path / "zeros.glb").write_bytes(glb(zeros, binary))
+    with pytest.raises(SceneError, match=r"'zeros.glb' declares arrays of 4.8 MB, more than the 4 MB a mesh may be \(scene.max_mesh_mb\)"):
+        load_scene_text(mesh_scene("zeros.glb"), "<t>", tmp_path, limits=limits)
+    n = 20_000  # one box placed 20,000 times: 240,000 triangles from a 1 MB file, 12 s to build
+    placed = dict(header, nodes=[{"mesh": 0, "translation": [i * 1e-3, 0, 0]} for i in range(n)], scenes=[{"nodes": list(range(n))}])
+    (tmp_path / "placed.glb").write_bytes(glb(placed, binary))
+    with pytest.raises(SceneError, match="'placed.glb' holds 240000 triangles, more than the 100000 left of scene.max_triangles"):
+        load_scene_text(mesh_scene("placed.glb"), "<t>", tmp_path, limits=limits)
+
+
+def test_a_fifo_or_a_device_as_a_mesh_is_refused_at_once(tmp_path):
+    os.mkfifo(tmp_path / "fifo.stl")
+    (tmp_path / "s.toml").write_text(mesh_scene("fifo.stl"))
+    line = refused_in_one_line("run", "--scene", tmp_path / "s.toml", "--duration", "1", code=SceneError.exit_code, timeout=150)
+    assert line.endswith("object 'm': field 'mesh': mesh file 'fifo.stl' is a FIFO, not a regular file")
+    (tmp_path / "zero.stl").symlink_to("/dev/zero")
+    with pytest.raises(SceneError, match="mesh file 'zero.stl' is a device, not a regular file"):
+        load_scene_text(mesh_scene("zero.stl"), "<t>", tmp_path)
+
+
+def test_a_mesh_is_named_as_the_scene_gave_it_never_as_resolved(tmp_path):
+    (tmp_path / "loop_a.stl").symlink_to("loop_b.stl")
+    (tmp_path / "loop_b.stl").symlink_to("loop_a.stl")
+    text = mesh_scene("loop_a.stl")
+    for load in (lambda: load_scene_text(text, "<t>", tmp_path),
+                 lambda: load_scene_apart(text, "<remote>", tmp_path, DeviceConfig(), confined=True)):  # fmt: skip
+        with pytest.raises(SceneError) as e:
+            load()
+        assert str(e.value).endswith("field 'mesh': mesh file 'loop_a.stl' cannot be read: Too many levels of symbolic links")
+        assert str(tmp_path) not in str(e.value)
+    with pytest.raises(SceneError) as e:
+        load_scene_text(mesh_scene("missing.stl"), "<t>", tmp_path)
+    assert "'missing.stl' not found" in str(e.value) and str(tmp_path) not in str(e.value)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pickle
 import sys
 
-from ..errors import OmniError
+from ..errors import OmniError, SceneError
 from .loader import load_scene_text
 
 
@@ -17,6 +17,8 @@ def main() -> None:
         result = ("ok", load_scene_text(text, source, base_dir, device, fcl=False, **options))
     except OmniError as e:
         result = ("error", e)
+    except Exception as e:  # a bug: only its kind is told, as its message may hold the server's paths
+        result = ("error", SceneError(source, None, None, f"the scene loader failed: {type(e).__name__}"))
     sys.stdout.buffer.write(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
 
 

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import io
+import json
+import os
+import struct
 import warnings
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from ..config import clipped, read_regular, shown
+from ..errors import SceneError, describe
 from .schema import Fail, ObjectSpec
 
 #: Mesh file formats trimesh reads as triangle meshes here.
@@ -45,59 +51,102 @@ PRIMITIVES = {
 }
 
 
-def mesh_path(base_dir: Path, name: str, fail: Fail, confined: bool) -> tuple[Path, str]:
-    """(the file, how errors name it) of a scene's ``mesh = name``. ``confined``: the file must be
-    inside ``base_dir`` once every link is followed, and errors name it only as given (a remote
-    scene learns nothing of the server's file system)."""
+def mesh_path(base_dir: Path, name: str, fail: Fail, confined: bool) -> Path:
+    """The file of a scene's ``mesh = name``. ``confined``: it must be inside ``base_dir`` once
+    every link is followed (a remote scene reads nothing else of the server's file system)."""
     path = base_dir / name
-    if not confined:
-        return path, repr(str(path))
-    if Path(name).is_absolute() or not path.resolve().is_relative_to(base_dir.resolve()):
-        raise fail("mesh", f"{name!r} is outside the scene folder: a remote scene may name only meshes inside it")
-    return path, repr(name)
+    # realpath, not Path.resolve: that raises on a symlink loop, with the server's path in its message.
+    if confined and (Path(name).is_absolute() or not Path(os.path.realpath(path)).is_relative_to(base_dir.resolve())):
+        raise fail("mesh", f"{shown(name)} is outside the scene folder: a remote scene may name only meshes inside it")
+    return path
 
 
-def read_mesh(path: Path, fail: Fail, shown: str | None = None, max_bytes: int = 1 << 62) -> trimesh.Trimesh:
-    """A mesh file as one triangle mesh in its own units, coincident vertices merged. ``shown``:
-    how errors name the file; ``max_bytes``: the largest file read."""
-    shown = shown or repr(str(path))
+class LinkedFile(Exception):
+    """A mesh file names another file to be read with it; the message is that file's name."""
+
+
+class _NoLinks(trimesh.resolvers.Resolver):
+    """trimesh's resolver for a mesh read from its bytes: it serves no other file (a glTF buffer,
+    an image, an OBJ's materials), so what is read is the one file whose size was checked."""
+
+    def __init__(self):
+        pass
+
+    def get(self, name):
+        raise LinkedFile(name)
+
+    write = namespaced = get
+
+    def keys(self):
+        return []
+
+
+#: Bytes per element of a glTF accessor: its component's size, times the components of its type.
+_GLTF_COMPONENT_BYTES = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+_GLTF_TYPE_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+def _glb_arrays_bytes(data: bytes) -> int:
+    """What a GLB's accessors come to as arrays (bytes). trimesh makes each as large as it says,
+    even where no byte of the file backs it (zeros), so a 1 kB file could ask for gigabytes."""
+    (json_length,) = struct.unpack_from("<I", data, 12)
+    header = json.loads(data[20 : 20 + json_length])
+    return sum(abs(int(a["count"])) * _GLTF_COMPONENT_BYTES[a["componentType"]] * _GLTF_TYPE_COMPONENTS[a["type"]]
+               for a in header.get("accessors", ()))  # fmt: skip
+
+
+def _placed_triangles(scene: trimesh.Scene) -> int:
+    """A loaded file's triangles once each instance is placed: a GLB's nodes may place one mesh
+    many times, which concatenating them would build."""
+    return sum(len(getattr(scene.geometry.get(g), "faces", ())) * len(nodes) for g, nodes in scene.graph.geometry_nodes.items())
+
+
+def read_mesh(path: Path, fail: Fail, shown_as: str, max_bytes: int = 1 << 62, max_triangles: int = 1 << 62) -> trimesh.Trimesh:
+    """A mesh file as one triangle mesh in its own units, coincident vertices merged. ``shown_as``:
+    how errors name the file (as the scene gave it, never as resolved here). ``max_bytes``: the
+    largest file read, and what its arrays may come to; ``max_triangles``: the most it may hold,
+    checked before they are built. Materials are not read; a mesh that needs another file is refused."""
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in MESH_FORMATS:
-        raise fail("mesh", f"unknown mesh format {path.suffix or path.name!r} (expected one of: {', '.join(MESH_FORMATS)})")
-    if path.is_dir():
-        raise fail("mesh", f"{shown} is a folder, not a mesh file")
-    if not path.is_file():
-        raise fail("mesh", f"mesh file {shown} not found")
-    if (size := path.stat().st_size) > max_bytes:
-        raise fail("mesh", f"{shown} is {size / 1e6:.1f} MB, more than the {max_bytes / 1e6:g} MB a mesh may be (scene.max_mesh_mb)")
+        raise fail("mesh", f"unknown mesh format {shown(path.suffix or path.name)} (expected one of: {', '.join(MESH_FORMATS)})")
+    bound = "a mesh may be (scene.max_mesh_mb)"
+    data = read_regular(path, lambda why: fail("mesh", f"mesh file {shown_as} {why}"), max_bytes, bound)
     try:
-        # force="mesh" concatenates the geometry of a scene (GLB).
-        mesh = trimesh.load(path, file_type=fmt, force="mesh", process=False)
+        if fmt == "glb" and (size := _glb_arrays_bytes(data)) > max_bytes:
+            raise fail("mesh", f"{shown_as} declares arrays of {size / 1e6:.1f} MB, more than the {max_bytes / 1e6:g} MB {bound}")
+        scene = trimesh.load_scene(io.BytesIO(data), file_type=fmt, resolver=_NoLinks(), skip_materials=True, process=False)
+        if (count := _placed_triangles(scene)) > max_triangles:
+            raise fail("mesh", f"{shown_as} holds {count} triangles, more than the {max_triangles} left of scene.max_triangles")
+        mesh = scene.to_mesh()  # a scene's geometry (GLB) in one mesh
+    except SceneError:
+        raise
+    except LinkedFile as e:
+        raise fail("mesh", f"{shown_as} names another file, {shown(str(e))}: a mesh must be one self-contained file") from None
     except ImportError:  # trimesh reaches for an optional text-encoding guesser on binary junk
-        raise fail("mesh", f"cannot read {shown} as a {fmt} mesh: it is not a valid {fmt} file") from None
+        raise fail("mesh", f"cannot read {shown_as} as a {fmt} mesh: it is not a valid {fmt} file") from None
     except Exception as e:  # trimesh's readers raise anything from ValueError to struct.error
-        raise fail("mesh", f"cannot read {shown} as a {fmt} mesh: {e}") from None
+        raise fail("mesh", f"cannot read {shown_as} as a {fmt} mesh: {clipped(describe(e))}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise fail("mesh", f"{shown} holds no triangles (empty, or not a {fmt} mesh)")
+        raise fail("mesh", f"{shown_as} holds no triangles (empty, or not a {fmt} mesh)")
     if not np.isfinite(mesh.vertices).all():
-        raise fail("mesh", f"{shown} has NaN or infinite vertex coordinates")
+        raise fail("mesh", f"{shown_as} has NaN or infinite vertex coordinates")
     # STL repeats every vertex per face; merging lets is_watertight see the shared edges.
     mesh.merge_vertices(merge_tex=True, merge_norm=True)
     return mesh
 
 
 def world_mesh(spec: ObjectSpec, base_dir: Path, fail: Fail, confined: bool = False, max_bytes: int = 1 << 62,
-               ) -> tuple[trimesh.Trimesh, bool]:  # fmt: skip
+               max_triangles: int = 1 << 62) -> tuple[trimesh.Trimesh, bool]:  # fmt: skip
     """(mesh in the world frame, closed) of one object: scaled, then rotated, then translated.
-    ``confined`` and ``max_bytes``: see ``mesh_path`` and ``read_mesh``.
+    ``confined``: see ``mesh_path``; ``max_bytes`` and ``max_triangles``: see ``read_mesh``.
 
     Degenerate faces are dropped with a warning. A closed mesh (primitive, plane, watertight file)
     is wound counter-clockwise seen from outside.
     """
     if spec.kind == "mesh":
-        path, shown = mesh_path(base_dir, spec.shape["mesh"], fail, confined)
-        local = read_mesh(path, fail, shown, max_bytes)
-        what = f"mesh {spec.shape['mesh']!r}"
+        name = shown(spec.shape["mesh"])
+        local = read_mesh(mesh_path(base_dir, spec.shape["mesh"], fail, confined), fail, name, max_bytes, max_triangles)
+        what = f"mesh {name}"
     else:
         local = PRIMITIVES[spec.kind](spec.shape)
         what = spec.kind

@@ -176,7 +176,8 @@ def load_scene_text(text: str, source: str, base_dir: Path, device: DeviceConfig
     head, specs, effects, rows = read_scene_text(text, source, device, allow_unsafe=allow_unsafe, limits=limits)
     objects, triangles = [], 0
     for s in specs:
-        mesh, closed = world_mesh(s, base_dir, schema.failer(source, s.name), confined, limits.max_mesh_bytes)
+        mesh, closed = world_mesh(s, base_dir, schema.failer(source, s.name), confined, limits.max_mesh_bytes,
+                                  limits.max_triangles - triangles)  # fmt: skip
         objects.append(SceneObject(s.name, s.kind, mesh, s.material, closed))
         triangles += len(mesh.faces)
         if triangles > limits.max_triangles:
