@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 
 from . import __version__
+from .config import clipped, shown
 from .errors import ConfigError, SceneError
 from .rendering.layout import MAT
 from .rendering.safety import SP
@@ -45,7 +46,7 @@ def changed_materials(rows, scene, materials: dict, limits: dict, own_limits: bo
     bounds = {key: limits[key] for key in ("max_stiffness", "max_damping")}
     for name, change in materials.items():
         if name not in names:
-            raise ConfigError("params", f"materials.{name}", f"no object {name!r} in scene {scene.name!r}")
+            raise ConfigError("params", f"materials.{clipped(name)}", f"no object {shown(name)} in scene {scene.name!r}")
         if not isinstance(change, dict):
             raise ConfigError("params", f"materials.{name}", "must be an object of material fields")
         row = rows[names[name]]
@@ -61,7 +62,7 @@ def checked_max_force(max_force, limits: dict, own_limits: bool) -> float | None
         return None
     whose = " (the lower of the configuration's and the device's own limit)" if own_limits else ""
     if isinstance(max_force, bool) or not isinstance(max_force, (int, float)) or not 0 < max_force <= limits["max_force"]:
-        raise ConfigError("params", "max_force", f"must be in (0, {limits['max_force']:g}] N{whose}, got {max_force!r}")
+        raise ConfigError("params", "max_force", f"must be in (0, {limits['max_force']:g}] N{whose}, got {shown(max_force)}")
     return float(max_force)
 
 

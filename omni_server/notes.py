@@ -17,6 +17,9 @@ from .servo.clock import python_monotonic_ns
 QUEUE = 4096
 #: A note kind (e.g. a stream of remote forces) is logged at most this often (s), by default.
 INTERVAL = 0.25
+#: The longest note's text (characters): a note quotes what a client sent, and a recording's log,
+#: a view and stderr each took a 900 kB refusal whole.
+MAX_TEXT = 600
 
 
 class Notes:
@@ -36,7 +39,7 @@ class Notes:
     def post(self, kind: str, level: str, text: str, data: dict | None = None) -> None:
         """``level``: info, warning or error. ``data``: what a reader needs beyond the text (a
         scene note holds its scene)."""
-        note = (python_monotonic_ns(), kind, level, text, data)
+        note = (python_monotonic_ns(), kind, level, cut(text), data)
         for queue in self._readers:
             queue.append(note)
 
@@ -56,3 +59,8 @@ class Throttle:
             return None
         self._last[kind] = (t_ns, 0)
         return text + (f" (and {held} more since the last)" if held else "")
+
+
+def cut(text: str) -> str:
+    """``text`` in at most MAX_TEXT characters: a note, a refusal, a log line."""
+    return text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 3] + "..."

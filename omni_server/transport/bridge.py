@@ -21,7 +21,7 @@ import zenoh
 from .. import commands, faults
 from ..config import ZenohConfig
 from ..errors import ConfigError, OmniError, describe
-from ..notes import Throttle
+from ..notes import Throttle, cut
 from ..rendering.safety import SP
 from . import wire
 from .host import BridgeHost
@@ -213,62 +213,72 @@ class ZenohBridge:
     def _answer(self, query, command) -> None:
         """Run a command from a get; reply with its result or the reason it was refused."""
         try:
-            result = command(bytes(query.payload) if query.payload is not None else b"")
-        except (wire.WireError, OmniError) as e:
-            self._refused(f"refused {query.key_expr}: {e}")
-            query.reply_err(wire.to_json({"ok": False, "error": str(e)}))
-        except Exception as e:  # a bug in a command: answered and logged, never a traceback
-            self._refused(f"failed {query.key_expr}: {type(e).__name__}: {describe(e)}", level="error")
-            query.reply_err(wire.to_json({"ok": False, "error": f"internal error: {type(e).__name__}: {describe(e)}"}))
+            result = command(query.payload)
+        except Exception as e:
+            self._reply(query, None, e)
         else:
+            self._reply(query, result, None)
+
+    def _reply(self, query, result: dict | None, error: Exception | None) -> None:
+        """Answer a get with ``result``, or with the reason ``error`` refused it."""
+        if error is None:
             query.reply(query.key_expr, wire.to_json({"ok": True, **result}))
+        else:
+            query.reply_err(wire.to_json({"ok": False, "error": self._refusal(str(query.key_expr), error)}))
         query.drop()  # finalise now, so the client's get ends without waiting for its timeout
 
     def _quiet(self, payload, command) -> None:
         """Run a command from a put: there is nobody to answer, so a refusal is logged and counted."""
         try:
-            command(bytes(payload))
-        except (wire.WireError, OmniError) as e:
-            self._refused(f"refused a put: {e}")
-        except Exception as e:  # as in _answer
-            self._refused(f"failed a put: {type(e).__name__}: {describe(e)}", level="error")
+            command(payload)
+        except Exception as e:
+            self._refusal("a put", e)
 
-    def _refused(self, text: str, level: str = "warning") -> None:
-        """Count a refused command and note it for the recording; log it, at most once a second
-        (a flood of bad commands must not flood stderr, or block on it)."""
+    def _refusal(self, what: str, e: Exception) -> str:
+        """The reason ``e`` refused a command (``what``), cut short, as its client is told it.
+        It is counted, noted for the recording and logged, at most once a second (a flood of bad
+        commands must not flood stderr, or block on it)."""
+        if isinstance(e, (wire.WireError, OmniError)):
+            reason, level, line = str(e), "warning", f"refused {what}: {e}"
+        else:  # a bug in a command: answered and logged, never a traceback
+            reason = f"internal error: {type(e).__name__}: {describe(e)}"
+            level, line = "error", f"failed {what}: {reason}"
         self.rejected += 1
-        self.server.note("refused", level, text)
-        if (line := self._log_throttle.text(time.monotonic_ns(), "refused", text)) is not None:
-            getattr(log, level)(line)
+        self.server.note("refused", level, line)
+        if (shown_line := self._log_throttle.text(time.monotonic_ns(), "refused", cut(line))) is not None:
+            getattr(log, level)(shown_line)
+        return cut(reason)
 
-    def _check(self, payload: bytes) -> None:
+    def _payload(self, payload, name: str) -> bytes:
+        """The payload of command ``name`` as bytes, once remote control is known to be allowed
+        and the payload no larger than the command's bound (wire.MAX_BYTES): checked before
+        anything copies, decodes or parses it."""
         if not self.server.config.control.allow_remote:
             raise wire.WireError("remote control is disabled ([control] allow_remote = false)")
-        if len(payload) > wire.MAX_COMMAND_BYTES:
-            raise wire.WireError(f"payload of {len(payload)} bytes exceeds the limit of {wire.MAX_COMMAND_BYTES}")
+        if payload is None:
+            return b""
+        if (size := len(payload)) > (limit := wire.MAX_BYTES[name]):
+            raise wire.WireError(f"a {name} payload of {size} bytes exceeds the limit of {limit} bytes")
+        return bytes(payload)
 
-    def _force(self, payload: bytes) -> dict:
-        self._check(payload)
-        force, ttl = wire.decode_force(payload, float(self.server.safety[SP.max_force]), self.server.config.control.force_ttl_max)
+    def _force(self, payload) -> dict:
+        force, ttl = wire.decode_force(self._payload(payload, "force_feedback"), float(self.server.safety[SP.max_force]),
+                                       self.server.config.control.force_ttl_max)  # fmt: skip
         self.server.apply_force(force, ttl)
         return {"force": force.tolist(), "ttl": ttl}
 
-    def _scene(self, payload: bytes) -> dict:
-        self._check(payload)
+    def _scene(self, payload) -> dict:
         try:
-            text = payload.decode("utf-8")
+            text = self._payload(payload, "cmd/scene").decode("utf-8")
         except UnicodeDecodeError as e:
             raise wire.WireError(f"a scene is TOML text in UTF-8: {e}") from None
-        scene = self.server.load_scene_text(text)
-        return {"scene": scene.summary()}
+        return {"scene": self.server.load_scene_text(text).summary()}
 
-    def _params(self, payload: bytes) -> dict:
-        self._check(payload)
-        body = wire.decode_json(payload)
+    def _params(self, payload) -> dict:
+        body = wire.decode_json(self._payload(payload, "cmd/params"))
         wire.check_fields(body, {"version", "max_force", "materials"})
         max_force = wire.number(body["max_force"], "max_force") if "max_force" in body else None
         materials = body.get("materials", {})
         if not isinstance(materials, dict):
             raise wire.WireError("materials must be an object of object name -> {stiffness, damping, static_friction, dynamic_friction}")
         return self.server.set_params(max_force=max_force, materials=materials)
-

@@ -12,7 +12,7 @@ import struct
 import numpy as np
 
 from ..bounded import excess
-
+from ..config import clipped, shown
 from ..servo.record import LE_DTYPE, prefixed
 
 VERSION = 2  # 2: the state record gained f_ext, geometry, gimbal and orientation
@@ -32,8 +32,10 @@ POSE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("tick",
                  ("position", "<f8", (3,)), ("orientation", "<f8", (4,)), ("gimbal", "<f8", (3,))])  # fmt: skip
 FORCE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("force", "<f8", (3,)), ("ttl", "<f8")])
 
-#: Largest command payload accepted (bytes); a scene's TOML text is the largest there is.
-MAX_COMMAND_BYTES = 1 << 20
+#: The largest payload of each command (bytes), refused before anything decodes or parses it:
+#: checking and parsing a 1 MB command held the GIL for 90 ms, longer than the scene thread may
+#: go silent. A force is 40 bytes binary, about 100 as JSON; the largest shipped scene is 5 kB.
+MAX_BYTES = {"force_feedback": 512, "cmd/params": 64 << 10, "cmd/scene": 64 << 10}
 
 
 class WireError(ValueError):
@@ -143,7 +145,7 @@ def decode_json(payload: bytes) -> dict:
     if not isinstance(body, dict):
         raise WireError("expected a JSON object")
     if body.get("version", VERSION) != VERSION:
-        raise WireError(f"unsupported wire version {body.get('version')!r} (this server speaks {VERSION})")
+        raise WireError(f"unsupported wire version {shown(body.get('version'))} (this server speaks {VERSION})")
     return body
 
 
@@ -154,7 +156,7 @@ def _no_constants(name: str):
 def check_fields(body: dict, allowed: set[str], required: set[str] = frozenset()) -> None:
     unknown = set(body) - allowed
     if unknown:
-        raise WireError(f"unknown field(s) {', '.join(sorted(unknown))} (expected: {', '.join(sorted(allowed))})")
+        raise WireError(f"unknown field(s) {clipped(', '.join(sorted(unknown)))} (expected: {', '.join(sorted(allowed))})")
     missing = required - set(body)
     if missing:
         raise WireError(f"missing field(s) {', '.join(sorted(missing))}")
@@ -162,13 +164,13 @@ def check_fields(body: dict, allowed: set[str], required: set[str] = frozenset()
 
 def number(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise WireError(f"{name} must be a finite number, got {value!r}")
+        raise WireError(f"{name} must be a finite number, got {shown(value)}")
     return float(value)
 
 
 def vector(value, name: str, n: int = 3) -> list[float]:
     if not isinstance(value, list) or len(value) != n:
-        raise WireError(f"{name} must be a list of {n} numbers, got {value!r}")
+        raise WireError(f"{name} must be a list of {n} numbers, got {shown(value)}")
     return [number(v, name) for v in value]
 
 

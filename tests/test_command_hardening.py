@@ -1,0 +1,234 @@
+"""Remote commands as an attacker sends them (issue 22): payloads bounded before anything reads
+them, refusals that quote little of what was sent, nothing on stderr outside the one-line format,
+and scene loads that neither outlive their clients nor hold up a shutdown. A live CLI server and
+its clients in other processes."""
+
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+from omni_server import faults
+from omni_server.config import load_config
+from omni_server.recording.reader import read
+from omni_server.server import Server
+from omni_server.transport import wire
+
+from .conftest import cli_command
+from .test_zenoh import endpoint, free_port
+
+#: What the server's own stderr lines start with: its refusals and its warnings and errors.
+ONE_LINE = ("refused ", "failed ", "omni-server: ")
+
+
+class LiveRun:
+    """``omni-server run`` with remote control on, its output in files (never a full pipe)."""
+
+    def __init__(self, folder, *args):
+        self.port = free_port()
+        self.out, self.err = folder / "out.txt", folder / "err.txt"
+        with open(self.out, "w") as out, open(self.err, "w") as err:
+            self.proc = subprocess.Popen(cli_command("run", *args, "--set", "control.allow_remote=true",
+                                                     "--set", f'zenoh.listen=["{endpoint(self.port)}"]'),
+                                         stdout=out, stderr=err, env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+        deadline = time.monotonic() + 240  # a first start compiles the kernels
+        while "first tick" not in self.out.read_text():
+            assert self.proc.poll() is None and time.monotonic() < deadline, self.err.read_text()
+            time.sleep(0.1)
+
+    def client(self, script: str, *args, **kw) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-c", CLIENT + textwrap.dedent(script), endpoint(self.port), *map(str, args)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)  # fmt: skip
+
+    def interrupt(self) -> float:
+        """SIGINT; the seconds until the run exited."""
+        t0 = time.monotonic()
+        self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(timeout=120)
+        return time.monotonic() - t0
+
+    def stderr_lines(self) -> list[str]:
+        return [line for line in self.err.read_text().splitlines() if line.strip()]
+
+    def stats(self) -> dict:
+        line = next(line for line in self.out.read_text().splitlines() if line.startswith("loop stats: "))
+        return json.loads(line[len("loop stats: ") :])
+
+
+CLIENT = textwrap.dedent(
+    """
+    import json, sys, time, zenoh
+    from omni_server.client import Client
+
+    def answer(reply):
+        sample = reply.ok if reply.ok is not None else reply.err
+        return {"ok": reply.ok is not None, "text": sample.payload.to_bytes().decode("utf-8", "replace")}
+
+    def ask(c, name, payload, timeout=20.0, selector=""):
+        t0 = time.monotonic_ns()
+        answers = [answer(r) for r in c.session.get(c.key[name] + selector, payload=payload, timeout=timeout)]
+        return {"name": name, "sent": len(payload), "t0": t0, "t1": time.monotonic_ns(), "answers": answers}
+
+    def report(**kw):
+        print(json.dumps(kw), flush=True)
+
+    c = Client(sys.argv[1])
+    assert c.wait_alive(60.0)
+    """
+)
+
+
+def write_stl(path, tris) -> None:
+    with open(path, "wb") as f:
+        f.write(bytes(80) + struct.pack("<I", len(tris)))
+        for t in tris:
+            f.write(struct.pack("<12fH", 0.0, 0.0, 0.0, *np.ravel(t), 0))
+
+
+def degenerate_meshes(folder) -> list[str]:
+    """STL files of the kinds a scan or an exporter gets wrong, in ``folder``: every triangle on
+    one line; the same beside one good triangle; slivers 1e-13 m high."""
+    x = np.linspace(0.0, 0.05, 102)
+    zero = np.zeros_like(x)
+    line = np.stack([np.c_[x[:-2], zero[:-2], zero[:-2]], np.c_[x[1:-1], zero[1:-1], zero[1:-1]], np.c_[x[2:], zero[2:], zero[2:]]], axis=1)
+    sliver = line.copy()
+    sliver[:, 1, 1] = 1e-13
+    good = np.array([[[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]]])
+    meshes = {"collinear.stl": line, "mixed.stl": np.concatenate([good, line]), "sliver.stl": sliver}
+    for name, tris in meshes.items():
+        write_stl(folder / name, tris)
+    return list(meshes)
+
+
+# --- 1-3. one pressing run, attacked: oversized commands, long values, degenerate meshes ---------------
+
+ATTACK = """
+    scene_dir_meshes = sys.argv[2].split(",")
+    wall = '[[object]]\\nname = "wall"\\ntype = "box"\\nsize = [0.1, 0.1, 0.01]\\nposition = [0.0, -0.05, -0.08]\\n'
+    oversized = {"cmd/params": b" " * 1_000_000 + b'{"version": 2}',
+                 "cmd/scene": b" " * 1_000_000 + wall.encode(),
+                 "force_feedback": b" " * 1_000_000 + b'{"version": 2, "force": [0, 0, 0], "ttl": 0.1}'}
+    t0 = time.monotonic_ns()
+    for _ in range(6):
+        for name, payload in oversized.items():
+            report(phase="oversized", big=ask(c, name, payload), next=ask(c, "cmd/params", b'{"version": 2}'))
+    report(phase="window", t0=t0, t1=time.monotonic_ns())
+
+    # Long values, each refused 1.2 s after the last, so that each refusal reaches stderr.
+    long_force = json.dumps({"version": 2, "force": [0] * 300_000, "ttl": 0.1}).encode()
+    time.sleep(1.2)
+    c.session.put(c.key["force_feedback"], long_force, congestion_control=zenoh.CongestionControl.BLOCK)  # all of it, however busy
+    time.sleep(1.2)
+    long_values = [("force_feedback", long_force),
+                   ("cmd/params", json.dumps({"version": 2, "max_force": [0] * 20_000}).encode()),
+                   ("cmd/params", json.dumps({"version": 2, "x" * 60_000: 1}).encode()),
+                   ("cmd/params", json.dumps({"version": 2, "materials": {"y" * 60_000: {"stiffness": 1}}}).encode()),
+                   ("cmd/scene", ("z" * 60_000 + " = 1\\n").encode())]
+    for name, payload in long_values:
+        report(phase="long", asked=ask(c, name, payload))
+        time.sleep(1.2)
+
+    for mesh in scene_dir_meshes:
+        text = f'[[object]]\\nname = "m"\\ntype = "mesh"\\nmesh = "{mesh}"\\nposition = [0.0, -0.12, 0.0]\\n'
+        report(phase="degenerate", asked=ask(c, "cmd/scene", text.encode(), timeout=60.0))  # a busy machine loads slowly
+        time.sleep(1.2)
+    c.close()
+"""
+
+
+@pytest.fixture(scope="module")
+def attacked(tmp_path_factory):
+    """A pressing run, recorded, through every attack above; then ended with SIGINT."""
+    folder = tmp_path_factory.mktemp("attacked")
+    meshes = degenerate_meshes(folder)
+    path = folder / "attacked.mcap"
+    run = LiveRun(folder, "--script", "press", "--duration", "300", "--record", path, "--set", f"control.scene_dir={str(folder)!r}")
+    try:
+        client = run.client(ATTACK, ",".join(meshes))
+        out, err = client.communicate(timeout=240)
+        assert client.returncode == 0, err
+        assert run.interrupt() < 60
+    finally:
+        run.proc.kill()
+    assert run.proc.returncode == 0, run.err.read_text()[-3000:]
+    reports = [json.loads(line) for line in out.splitlines()]
+    return {phase: [r for r in reports if r["phase"] == phase] for phase in ("oversized", "window", "long", "degenerate")}, run, path
+
+
+def only(asked: dict) -> dict:
+    assert len(asked["answers"]) == 1, asked
+    return asked["answers"][0]
+
+
+def test_commands_past_their_size_are_refused_unread_and_the_press_goes_on(attacked):
+    # Checking and parsing each of these 1 MB commands held the GIL 90 ms: 6 to 169 stale ticks
+    # apiece, 1 N to 0. (Under the old 1 MiB bound, the params and the scene were even taken.)
+    phases, run, path = attacked
+    assert len(phases["oversized"]) == 18
+    for r in phases["oversized"]:
+        big, name = only(r["big"]), r["big"]["name"]
+        assert not big["ok"]
+        reason = json.loads(big["text"])["error"]
+        assert reason == f"a {name} payload of {r['big']['sent']} bytes exceeds the limit of {wire.MAX_BYTES[name]} bytes"
+        assert only(r["next"])["ok"], r["next"]  # the next command is answered as ever
+    ticks, _, _ = read(path)
+    window = phases["window"][0]
+    during = ticks[(ticks["t_ns"] >= window["t0"]) & (ticks["t_ns"] <= window["t1"])]  # one clock: CLOCK_MONOTONIC
+    assert len(during) > 50  # the 36 commands took 0.15 s here
+    assert np.all(np.diff(during["tick"]) == 1)
+    zeroed = int(np.bitwise_or.reduce(during["flags"])) & faults.ZEROING & ~faults.OVERRUN
+    assert not zeroed, faults.describe(zeroed)
+    assert np.linalg.norm(during["force"], axis=1).min() > 0.5, "the press held its force"
+
+
+def test_a_refusal_quotes_little_of_what_was_sent_in_its_reply_the_recording_and_stderr(attacked):
+    # The 300,000-element force list came back whole: 900 kB in the reply, in the recording's log
+    # and in one stderr line.
+    phases, run, path = attacked
+    answers = [only(r["asked"]) for r in phases["long"]]
+    assert len(answers) == 5 and not any(a["ok"] for a in answers)
+    assert all(len(a["text"]) < 1000 for a in answers), [len(a["text"]) for a in answers]
+    reasons = [json.loads(a["text"])["error"] for a in answers]
+    assert reasons[0].startswith("a force_feedback payload of") and "exceeds the limit" in reasons[0]
+    assert reasons[1].startswith("max_force must be a finite number, got [0, 0, ")
+    assert reasons[2].startswith("unknown field(s) xxx") and "(expected: materials, max_force, version)" in reasons[2]
+    assert "no object 'yyy" in reasons[3]
+    assert "unknown key" in reasons[4]
+    lines = run.stderr_lines()
+    assert all(len(line) < 1000 for line in lines), max(map(len, lines))
+    assert any(line.startswith("refused a put: a force_feedback payload of 900037 bytes exceeds the limit of 512 bytes") for line in lines), lines
+    assert sum("max_force must be a finite number" in line for line in lines) == 1, lines
+    with AnyReader([path]) as bag:
+        logs = [bag.deserialize(raw, c.msgtype).msg for c, _, raw in bag.messages([c for c in bag.connections if c.topic == "/rosout"])]
+    assert all(len(log) < 1000 for log in logs), max(map(len, logs))
+    assert any("refused a put: a force_feedback payload of 900037 bytes" in log for log in logs), logs
+    assert any("max_force must be a finite number" in log for log in logs), logs
+
+
+def test_remote_scenes_of_degenerate_meshes_say_one_line_at_most_on_stderr(attacked):
+    phases, run, _ = attacked
+    answers = [only(r["asked"]) for r in phases["degenerate"]]
+    assert [a["ok"] for a in answers] == [False, True, True], answers  # all collinear; one good triangle; slivers
+    assert "every face of the mesh 'collinear.stl' is degenerate" in answers[0]["text"]
+    stray = [line for line in run.stderr_lines() if not line.startswith(ONE_LINE)]
+    assert stray == [], stray
+
+
+@pytest.mark.xfail(strict=True, reason="FCL prints 'eigen: too many iterations in Jacobi transform.' on fd 2 while the "
+                   "server builds the broadphase of an object ~1e154 m across or more (scene/loader.py load_scene_apart -> "
+                   "scene/broadphase.py): the scene schema must bound sizes and positions first")  # fmt: skip
+def test_a_remote_scene_far_larger_than_any_workspace_is_refused_without_a_stray_line(capfd, tmp_path):
+    server = Server(load_config(None, ["zenoh.enabled=false", f"control.scene_dir={str(tmp_path)!r}"]))
+    capfd.readouterr()
+    with pytest.raises(Exception):
+        server.load_scene_text('[[object]]\nname = "b"\ntype = "box"\nsize = [1e200, 1e200, 1e200]\n')
+    assert capfd.readouterr().err == ""
+
