@@ -3,16 +3,21 @@ checked here, with the scene schema's own rules, then carried out by the server.
 command raises an ``OmniError`` that names the field and the reason; the run loses nothing.
 
 The force command is checked on the wire (``transport/wire.py decode_force``) and carried out by
-``Server.apply_force``: it is two words of the loop's control array.
+``Server.apply_force``: it is two words of the loop's control array. Remote scene loads wait
+their turn in ``SceneLoads``.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import threading
+import time
+from typing import Callable
 
 from . import __version__
 from .config import clipped, shown
-from .errors import ConfigError, SceneError
+from .errors import ConfigError, OmniError, SceneError
 from .rendering.layout import MAT
 from .rendering.safety import SP
 from .scene import load_scene_apart
@@ -31,6 +36,100 @@ def checked_scene(server, text: str, source: str, scene_dir):
     if not server.arena.fits(scene.mesh):
         raise SceneError(source, None, None, f"{len(scene.tris)} triangles: at most {server.arena.max_tris} fit this server (scene.max_triangles)")
     return scene
+
+
+#: Remote scene loads that may wait behind the one in progress; one more is refused at once.
+MAX_WAITING = 2
+#: How long a remote scene's client waits for its answer (s), unless its query says
+#: (``cmd/scene?timeout=S``); omni_server.client waits this long. A load not carried out by then
+#: is dropped: its client has been told Timeout, and a scene swapped in under nobody's command
+#: would surprise the hand on the device.
+SCENE_WAIT_S = 30.0
+#: What is kept of a client's wait for the answer to travel back to it (s).
+ANSWER_S = 0.5
+
+
+@dataclasses.dataclass(eq=False)
+class _Load:
+    text: str
+    source: str
+    wait_s: float
+    deadline: float  # time.monotonic(): carried out before this, or not at all
+    answer: Callable  # answer(result: dict | None, error: Exception | None), called once
+    _settled: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+
+    def settle(self, result: dict | None = None, error: Exception | None = None) -> None:
+        if self._settled.acquire(blocking=False):  # the first outcome is the answer
+            self.answer(result, error)
+
+
+class SceneLoads:
+    """Remote scene loads, carried out one at a time on a thread of their own (``omni-loads``).
+    Carried out on zenoh's thread, each held up every later message of its client, and the
+    server's shutdown waited for all of them (8 queued loads, up to 600 s each).
+
+    ``submit`` queues a load, or refuses it at once when MAX_WAITING already wait. A load is
+    dropped when its client has stopped waiting, and ``close`` (the server stops) answers every
+    load not yet carried out; a load in progress then goes on, but is not swapped in."""
+
+    def __init__(self, load: Callable):
+        """``load(text, source, check)``: load a scene and swap it in unless ``check()`` raises
+        first (``Server.load_scene_text``); returns the scene."""
+        self._load = load
+        self._cond = threading.Condition()
+        self._waiting: collections.deque[_Load] = collections.deque()
+        self._current: _Load | None = None
+        self._closed: str | None = None  # why no load is carried out any more
+        self._thread: threading.Thread | None = None
+
+    def submit(self, text: str, source: str, wait_s: float, answer: Callable) -> None:
+        """Queue a load whose client waits ``wait_s`` s; ``answer(result, error)`` is called once,
+        from the loads' thread or from ``close``, and must not raise."""
+        with self._cond:
+            if self._closed is None and len(self._waiting) >= MAX_WAITING:
+                raise OmniError(f"scene not loaded: busy, {MAX_WAITING} loads already wait behind the one in progress; try again later")
+            load = _Load(text, source, wait_s, time.monotonic() + wait_s - ANSWER_S, answer)
+            self._check(load)
+            self._waiting.append(load)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="omni-loads", daemon=True)
+                self._thread.start()
+            self._cond.notify()
+
+    def close(self, reason: str) -> None:
+        """Carry out no load from now on; answer every one not yet carried out with ``reason``."""
+        with self._cond:
+            self._closed = reason
+            dropped = [*self._waiting, *([self._current] if self._current else [])]
+            self._waiting.clear()
+            self._cond.notify()
+        for load in dropped:
+            load.settle(error=OmniError(f"scene not loaded: {reason}"))
+
+    def _check(self, load: _Load) -> None:
+        """Raise if ``load`` must not be carried out (any more)."""
+        if self._closed is not None:
+            raise OmniError(f"scene not loaded: {self._closed}")
+        if time.monotonic() > load.deadline:
+            raise OmniError(f"scene not loaded: its client stopped waiting after {load.wait_s:g} s")
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._waiting and self._closed is None:
+                    self._cond.wait()
+                if self._closed is not None:
+                    return
+                load = self._current = self._waiting.popleft()
+            try:
+                self._check(load)
+                scene = self._load(load.text, load.source, lambda: self._check(load))
+            except Exception as e:  # the client's answer; this thread goes on to the next load
+                load.settle(error=e)
+            else:
+                load.settle({"scene": scene.summary()})
+            with self._cond:
+                self._current = None
 
 
 def _params_error(field: str | None, reason: str) -> ConfigError:

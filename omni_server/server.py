@@ -342,11 +342,13 @@ class Server:
         ctl.i8[L.CT.ext_expiry_ns] = clock.python_monotonic_ns() + ttl * 1e9
         self.note("force", "info", f"remote force {np.round(force, 3).tolist()} N for {ttl:g} s")
 
-    def load_scene_text(self, text: str, source: str = "<remote scene>"):
+    def load_scene_text(self, text: str, source: str = "<remote scene>", check=lambda: None):
         """Check a scene given as TOML text (``commands.checked_scene``) and swap it in at the
-        next refresh; returns it."""
+        next refresh, unless ``check()`` raises once it is loaded (its client gave up meanwhile:
+        ``commands.SceneLoads``); returns it."""
         scene = commands.checked_scene(self, text, source, resolve(self.config.control.scene_dir, self.config_dir))
         with self._commands:  # a set_params meanwhile sees one scene with its own materials
+            check()
             self.feed.swap(scene)
             self.scene = scene
             self.note("scene", "info", f"scene {scene.name!r} loaded from {source}", {"scene": scene})

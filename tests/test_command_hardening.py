@@ -22,7 +22,7 @@ from omni_server.recording.reader import read
 from omni_server.server import Server
 from omni_server.transport import wire
 
-from .conftest import cli_command
+from .conftest import ROOT, cli_command
 from .test_zenoh import endpoint, free_port
 
 #: What the server's own stderr lines start with: its refusals and its warnings and errors.
@@ -54,6 +54,24 @@ class LiveRun:
         self.proc.send_signal(signal.SIGINT)
         self.proc.wait(timeout=120)
         return time.monotonic() - t0
+
+    def descendants(self) -> set[int]:
+        found, todo = set(), [self.proc.pid]
+        while todo:
+            pid = todo.pop()
+            try:
+                tasks = os.listdir(f"/proc/{pid}/task")
+            except FileNotFoundError:
+                continue
+            for tid in tasks:
+                try:
+                    with open(f"/proc/{pid}/task/{tid}/children") as f:
+                        children = [int(c) for c in f.read().split()]
+                except FileNotFoundError:
+                    continue
+                found.update(children)
+                todo.extend(children)
+        return found
 
     def stderr_lines(self) -> list[str]:
         return [line for line in self.err.read_text().splitlines() if line.strip()]
@@ -232,3 +250,71 @@ def test_a_remote_scene_far_larger_than_any_workspace_is_refused_without_a_stray
         server.load_scene_text('[[object]]\nname = "b"\ntype = "box"\nsize = [1e200, 1e200, 1e200]\n')
     assert capfd.readouterr().err == ""
 
+
+# --- 4. scene loads that wait: dropped when their clients stop waiting, cancelled by a shutdown -------
+
+QUEUE = """
+    slow, quick = open(sys.argv[2]).read().encode(), open(sys.argv[3]).read().encode()
+    key = c.key["cmd/scene"]
+    first = c.session.get(key + "?timeout=120", payload=slow, timeout=120.0)  # however busy the machine
+    time.sleep(0.5)  # the slow load is under way; this one waits behind it, for 1 s
+    report(late=ask(c, "cmd/scene", quick, timeout=1.0, selector="?timeout=1"))
+    report(first=[answer(r) for r in first])
+    time.sleep(8.0)  # time enough for the late load, were it carried out
+    report(scene=c.info(timeout=20.0)["scene"]["name"])
+    gets = [c.session.get(key, payload=slow, timeout=120.0) for _ in range(8)]
+    report(sent=True)
+    report(queued=[[answer(r) for r in g] for g in gets])
+"""
+
+
+@pytest.fixture(scope="module")
+def queued(tmp_path_factory):
+    """A run given a slow scene load, one that waits behind it for 1 s only, then 8 slow loads at
+    once, and SIGINT a second later."""
+    folder = tmp_path_factory.mktemp("queued")
+    run = LiveRun(folder, "--script", "press", "--duration", "600", "--set", f"control.scene_dir={str(ROOT / 'scenes')!r}")
+    loaders = set()
+    try:
+        # The rock's 81,920 triangles take seconds to load.
+        client = run.client(QUEUE, ROOT / "scenes" / "dense_mesh.toml", ROOT / "scenes" / "thin_plate.toml")
+        reports = {}
+        while "sent" not in reports:
+            line = client.stdout.readline()
+            assert line, client.stderr.read()
+            reports |= json.loads(line)
+        time.sleep(1.0)
+        loaders = run.descendants()
+        exit_s = run.interrupt()
+        out, err = client.communicate(timeout=120)
+        assert client.returncode == 0, err
+        reports |= json.loads(out)
+    finally:
+        run.proc.kill()
+        for pid in loaders:  # the loader of the load in progress, if it outlived the run
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    return reports, run, exit_s
+
+
+def test_a_scene_load_whose_client_stopped_waiting_is_never_carried_out(queued):
+    # Each load used to be carried out when its turn came, however long its client had been gone.
+    reports, run, _ = queued
+    assert reports["late"]["answers"] == [{"ok": False, "text": "Timeout"}], "its client was told Timeout"
+    assert [a["ok"] for a in reports["first"]] == [True]
+    assert reports["scene"] == "dense_mesh", "the late scene was never swapped in"
+    assert any(line.startswith("refused omni/omni0/cmd/scene: scene not loaded: its client stopped waiting after 1 s")
+               for line in run.stderr_lines()), run.stderr_lines()  # fmt: skip
+
+
+def test_sigint_ends_a_run_at_once_with_scene_loads_queued(queued):
+    # It ended after its 8 queued loads had run, each allowed up to 600 s.
+    reports, run, exit_s = queued
+    assert run.proc.returncode == 0, run.err.read_text()[-3000:]
+    assert exit_s < 10.0, exit_s
+    reasons = sorted(json.loads(g[0]["text"])["error"] for g in reports["queued"])
+    busy = "scene not loaded: busy, 2 loads already wait behind the one in progress; try again later"
+    assert reasons == [busy] * 5 + ["scene not loaded: the server is shutting down"] * 3, reasons  # sorted
+    assert "failed" not in run.stats()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import re
 import time
@@ -19,7 +20,7 @@ import numpy as np
 import zenoh
 
 from .. import commands, faults
-from ..config import ZenohConfig
+from ..config import ZenohConfig, shown
 from ..errors import ConfigError, OmniError, describe
 from ..notes import Throttle, cut
 from ..rendering.safety import SP
@@ -116,6 +117,7 @@ class ZenohBridge:
         self._window: list[np.ndarray] = []
         self.rejected = 0
         self._log_throttle = Throttle(1.0)  # refusals reach stderr at most once a second
+        self.loads = commands.SceneLoads(server.load_scene_text)
         self._declared = []
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -128,11 +130,12 @@ class ZenohBridge:
             s.declare_queryable(self.key["info"], self._on_info),
             s.declare_queryable(self.key["force_feedback"], lambda q: self._answer(q, self._force)),
             s.declare_subscriber(self.key["force_feedback"], lambda sample: self._quiet(sample.payload, self._force)),
-            s.declare_queryable(self.key["cmd/scene"], lambda q: self._answer(q, self._scene)),
+            s.declare_queryable(self.key["cmd/scene"], self._on_scene),
             s.declare_queryable(self.key["cmd/params"], lambda q: self._answer(q, self._params)),
         ]
 
     def close(self) -> None:
+        self.loads.close("the server is shutting down")  # answered while the session is still open
         for d in self._declared:
             d.undeclare()
         self._declared = []
@@ -219,6 +222,15 @@ class ZenohBridge:
         else:
             self._reply(query, result, None)
 
+    def _on_scene(self, query) -> None:
+        """Queue a scene load from a get (``commands.SceneLoads``): it is answered once carried
+        out or dropped, and zenoh's thread goes on at once to this client's next message."""
+        try:
+            text = self._scene_text(query.payload)
+            self.loads.submit(text, "<remote scene>", self._wait_s(query), lambda result, error: self._reply(query, result, error))
+        except Exception as e:
+            self._reply(query, None, e)
+
     def _reply(self, query, result: dict | None, error: Exception | None) -> None:
         """Answer a get with ``result``, or with the reason ``error`` refused it."""
         if error is None:
@@ -267,12 +279,26 @@ class ZenohBridge:
         self.server.apply_force(force, ttl)
         return {"force": force.tolist(), "ttl": ttl}
 
-    def _scene(self, payload) -> dict:
+    def _scene_text(self, payload) -> str:
         try:
-            text = self._payload(payload, "cmd/scene").decode("utf-8")
+            return self._payload(payload, "cmd/scene").decode("utf-8")
         except UnicodeDecodeError as e:
             raise wire.WireError(f"a scene is TOML text in UTF-8: {e}") from None
-        return {"scene": self.server.load_scene_text(text).summary()}
+
+    @staticmethod
+    def _wait_s(query) -> float:
+        """How long the client waits for its scene (s): what its query says (``?timeout=S``), else
+        commands.SCENE_WAIT_S. zenoh tells a queryable nothing of the client's own timeout."""
+        said = query.parameters.get("timeout")
+        if said is None:
+            return commands.SCENE_WAIT_S
+        try:
+            wait_s = float(said)
+        except ValueError:
+            wait_s = math.nan
+        if not wait_s > 0:
+            raise wire.WireError(f"timeout must be a number of seconds above 0, got {shown(said)}")
+        return wait_s
 
     def _params(self, payload) -> dict:
         body = wire.decode_json(self._payload(payload, "cmd/params"))
