@@ -100,7 +100,6 @@ class Server:
         self.realtime = False  # the servo thread runs SCHED_FIFO
         self.servo_tid: int | None = None
         self.keeper = None  # the process that keeps the servo's CPU from idling (servo.keep_cpu_busy)
-        self._cpu_claim = None  # the servo's CPU, held against other servers on the machine
         self.servo_switches: dict[str, float] = {}  # the servo thread's context switches per second
         self._thread = threading.Thread(target=self._loop, name="omni-servo", daemon=True)
 
@@ -164,11 +163,6 @@ class Server:
     def start(self, duration_s: float | None = None) -> None:
         """Open the device and start the threads and attachments. If a part fails to start, what
         did start is stopped again (the force ramps out) and a ComponentError names the part."""
-        if self._cpu_claim is None:
-            self._cpu_claim, warning = scheduling.claim_cpu(self.servo_cpu)
-            if warning:
-                self.servo_cpu = None
-                self.warnings.append(warning)
         scheduling.SERVO_CPU[:] = [] if self.servo_cpu is None else [self.servo_cpu]
         if self.servo_cpu is not None and self._affinity is None:
             # Threads and processes made from here on (the feed, the edge, zenoh's) inherit the
@@ -265,9 +259,6 @@ class Server:
             sys.setswitchinterval(self._switch_s)
             self._switch_s = None
         scheduling.SERVO_CPU[:] = []  # helpers made from now on may use every CPU again
-        if self._cpu_claim is not None:
-            self._cpu_claim.release()
-            self._cpu_claim = None
         if self.config.servo.lock_memory:
             scheduling.unlock_memory()
         if self.keeper is not None:

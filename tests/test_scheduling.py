@@ -188,25 +188,6 @@ def test_a_caller_confined_to_one_cpu_still_gets_a_pinned_servo():
         os.sched_setaffinity(0, everything)
 
 
-@pytest.mark.skipif(len(scheduling.PROCESS_CPUS) < 2, reason="pinning needs two CPUs")
-def test_a_second_server_on_the_machine_leaves_the_first_ones_cpu_alone():
-    # CPU 0, which no server takes unless told: other servers on this machine keep out of the way.
-    server = running(Server(load_config(None, ["zenoh.enabled=false", "servo.cpu=0"])))
-    everything = set(scheduling.PROCESS_CPUS)
-    try:
-        # As from another shell: every CPU (a child of this thread would inherit its confinement).
-        r = run_cli("run", "--duration", "1", "--set", "zenoh.enabled=false", "--set", "servo.cpu=0", timeout=300,
-                    preexec_fn=lambda: os.sched_setaffinity(0, everything))  # fmt: skip
-        assert r.returncode == 0, r.stderr
-        assert f"CPU {server.servo_cpu} is the servo CPU of another omni-server (pid {os.getpid()})" in r.stdout + r.stderr
-        assert os.sched_getaffinity(server.servo_tid) == {server.servo_cpu}
-    finally:
-        server.stop()
-    # Let go with the server: the next one pins again.
-    r = run_cli("run", "--duration", "1", "--set", "zenoh.enabled=false", "--set", "servo.cpu=0", timeout=300)
-    assert r.returncode == 0 and "another omni-server" not in r.stdout + r.stderr, r.stdout + r.stderr
-
-
 def test_a_real_time_loop_without_a_cpu_of_its_own_spins_briefly_and_a_busy_loop_is_never_real_time():
     unpinned = Server(load_config(None, ["zenoh.enabled=false", "servo.pin=false"]))
     assert unpinned.servo_cpu is None and unpinned.control.i8[CT.spin_ns] == UNPINNED_SPIN_NS

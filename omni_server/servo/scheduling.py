@@ -27,7 +27,6 @@ runs SCHED_OTHER and the server says once what is lost and how to permit it (``F
 from __future__ import annotations
 
 import ctypes
-import fcntl
 import os
 import signal
 import subprocess
@@ -85,47 +84,6 @@ def pin_thread(cpu: int) -> str | None:
     except OSError as e:
         return f"could not pin the loop to CPU {cpu}: {e}"
     return None
-
-
-class CpuClaim:
-    """This process's hold on a CPU for its servo, against other servers on the machine: an
-    exclusive lock on a file named for the CPU, let go by ``release`` or when the process dies.
-    Two servers pinned to one CPU, both SCHED_FIFO, took turns: the second missed 104 of 2,050."""
-
-    DIR = "/dev/shm" if os.path.isdir("/dev/shm") else "/tmp"
-
-    def __init__(self, cpu: int):
-        self.cpu, self.path = cpu, os.path.join(self.DIR, f"omni-server-cpu{cpu}.lock")
-        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip() or "?"
-            self.release()
-            raise CpuTaken(f"CPU {cpu} is the servo CPU of another omni-server (pid {holder})") from None
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, str(os.getpid()).encode(), 0)
-
-    def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # the lock goes with the descriptor
-            self._fd = None
-
-
-class CpuTaken(Exception):
-    pass
-
-
-def claim_cpu(cpu: int | None) -> tuple[CpuClaim | None, str | None]:
-    """A claim on ``cpu`` for this servo, or (None, why not) when another server holds it."""
-    if cpu is None:
-        return None, None
-    try:
-        return CpuClaim(cpu), None
-    except CpuTaken as e:
-        return None, f"{e}: this loop runs unpinned, so both keep their deadlines"
-    except OSError as e:
-        return None, f"could not claim CPU {cpu} for the servo ({e.strerror}): this loop runs unpinned"
 
 
 def threads() -> list[int]:
