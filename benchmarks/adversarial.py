@@ -757,6 +757,9 @@ def case_foxglove_churn(t: Trial) -> None:
     t.check(after - before < 30 and left - before < 30, f"grew {max(after, left) - before:.0f} MB")
 
 
+VIEW_S = 3.0  # how long the new viewer watches
+
+
 def case_foxglove_idle(t: Trial) -> None:
     n = 1000 if t.quick else 3000
     s = t.server("--script", "idle", press=False, record=False, zenoh=False, foxglove=True)
@@ -767,19 +770,21 @@ def case_foxglove_idle(t: Trial) -> None:
     time.sleep(7.0)  # past the view's handshake timeout (5 s) and its sweeps
     held = fds(s.pid)
     out = t.tmp / "viewer.pkl"
-    viewer = t.helper(VIEWER, s.view_port, 3, out)
+    viewer = t.helper(VIEWER, s.view_port, VIEW_S, out)
     viewer.finish(60.0)
-    got = len(pickle.loads(out.read_bytes())["messages"]) if viewer.rc == 0 and out.exists() else 0
+    stamps = [m[1] for m in pickle.loads(out.read_bytes())["messages"]] if viewer.rc == 0 and out.exists() else []
+    served = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0  # how long it got data, of VIEW_S
     peaked = peak.stop()
     for sock in socks:
         sock.close()
     s.stop()
     t.done = f"view; {n} idle connections (half raw TCP, half an unread WebSocket handshake), then a new viewer"
     t.figure(f"{len(socks)} opened ({failed} not), server fds {base} -> {held} 7 s later (peak {peaked:.0f}); "
-             f"the new viewer got {got} messages")
+             f"the new viewer got {len(stamps)} messages over {served:.1f} s of {VIEW_S:g}")
     t.check(held - base <= 64, f"held {held - base} descriptors more, 7 s after")
     said = re.findall(r"closed a connection: ([^(]+)", s.err())  # the view's reasons
-    t.check(got > 0, "the new viewer got nothing" + (f" (the view: {said[-1].strip()})" if said else f" (exit {viewer.rc})"))
+    t.check(served > VIEW_S - 1, f"the new viewer was served {served:.1f} s of {VIEW_S:g}"
+            + (f" (the view: {said[-1].strip()})" if said else f" (exit {viewer.rc})"))
 
 
 class Ask(threading.Thread):
@@ -890,14 +895,16 @@ def parallel(fn, items, workers: int = 2) -> list:
 
 
 def judged(t: Trial, label: str, p: Proc, expected: int | set | None = None) -> int | None:
-    """Bad input's rule for one command: it ends, with one line on stderr, a documented exit code
-    (``expected``, one or a set, if given), no traceback and no 'internal error'; the first rule
-    broken is a problem."""
+    """Bad input's rule for one command: it ends with a documented exit code (``expected``, one or
+    a set, if given), no traceback, no 'internal error', and a refusal says why in one line (a
+    command that succeeds may say more, a progress bar, but no stray line); the first rule broken is
+    a problem."""
     lines = nonempty(p.err())
     expected = {expected} if isinstance(expected, int) else expected
     why = ("hung" if p.hung else "Traceback" if "Traceback" in p.err() else "exit 1" if p.rc == 1
            else f"exit {p.rc}, not {'/'.join(map(str, sorted(expected)))}" if expected and p.rc not in expected
-           else f"exit {p.rc}" if p.rc not in DOCUMENTED else f"{len(lines)} stderr lines" if len(lines) > 1
+           else f"exit {p.rc}" if p.rc not in DOCUMENTED else f"{len(lines)} stderr lines" if len(lines) > 1 and p.rc != 0
+           else f"{len(stray_lines(p.err()))} stray stderr lines" if stray_lines(p.err())
            else "internal error" if "internal error" in p.out() + p.err() else None)  # fmt: skip
     if why:
         t.fail(f"{label}: {why}")
