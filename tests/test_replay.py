@@ -33,10 +33,10 @@ def wait_for_tick(server, tick):
 @pytest.fixture(scope="module")
 def eventful(tmp_path_factory):
     """A 4 s press on a wall, with everything the environment can do to a tick: a driver error,
-    a remote force, a stalled scene thread, and a cover so small (3.1 mm, the slide budget 3 mm) that the loop renders now
-    on the near objects, now on every one."""
+    a remote force, a stalled scene thread, and a cover so small (4.5 mm) that the loop renders on
+    the near objects in free space and on every one in contact (2 mm deep plus the 3 mm slide)."""
     path = tmp_path_factory.mktemp("rec") / "eventful.mcap"
-    config = load_config(None, ["driver.sim.script=press", "zenoh.enabled=false", "scene.local_radius=0.0031"])
+    config = load_config(None, ["driver.sim.script=press", "zenoh.enabled=false", "scene.local_radius=0.0045"])
     scene = wall(500.0)
     base = SimDriver.from_config(config, scene)
     driver = SimDriver(config.device.arm, base.table, base.initial_q(), error_tick=2500)

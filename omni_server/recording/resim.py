@@ -156,8 +156,10 @@ class Resimulation:
                        RingArrays(out_f8, raw, np.zeros(1, dtype=np.int64)), begin, end)  # fmt: skip
             if progress is not None:
                 progress(end, n)
-        # The clock's fields come from the recording: they describe when, not what.
+        # The clock's fields come from the recording: they describe when, not what; so does the
+        # scene thread's cover (``geometry``), which changes no tick.
         out["t_ns"], out["period_error_ns"] = self.recorded["t_ns"][:n], self.recorded["period_error_ns"][:n]
+        out["geometry"] = self.recorded["geometry"][:n]
         return out
 
     def output_metadata(self) -> dict[str, dict[str, str]]:

@@ -73,8 +73,9 @@ EXIT_STOP = 2
 
 #: The environment's faults: the loop's watchdogs see them, the tick kernel only obeys them (and
 #: a re-simulation takes them from the recording). GEOMETRY_STALE is set only in recordings of
-#: versions whose loop waited on the scene thread; their re-simulation obeys it too.
-ENVIRONMENT = faults.GEOMETRY_STALE | faults.EDGE_DEAD | faults.OVERRUN | faults.SHUTDOWN
+#: versions whose loop waited on the scene thread; their re-simulation obeys it too. ALL_OBJECTS
+#: changes nothing but itself: a re-simulation, which always renders on every object, copies it.
+ENVIRONMENT = faults.GEOMETRY_STALE | faults.EDGE_DEAD | faults.OVERRUN | faults.SHUTDOWN | faults.ALL_OBJECTS
 
 #: Loop state carried from tick to tick, and the tick's working vectors.
 LOOP_STATE = Layout("LoopState",
