@@ -169,6 +169,9 @@ class ZenohConfig:
     multicast_scouting: bool = setting(False, doc="discover peers by multicast (off: loopback stays private)")
     config_file: str = setting("", doc="a standard zenoh json5 config (routers, TLS, access control); overrides the above")
     stats_hz: float = setting(10.0, gt=0.0, le=100.0, doc="rate of the stats topic (Hz)")
+    accept_timeout_s: float = setting(3.0, gt=0.0, le=60.0, doc="an incoming connection that has not opened a session in this long is closed (s)")
+    accept_pending: int = setting(100, ge=1, le=10000, doc="most incoming connections in their handshake at once; more are closed at once")
+    max_sessions: int = setting(64, ge=1, le=10000, doc="most zenoh sessions at once; more are refused")
 
     def problems(self) -> list[tuple[str, str]]:
         bad = [(k, "must not be empty, start or end with '/', or hold wildcards") for k in ("prefix", "device")

@@ -35,10 +35,11 @@ TOPICS = ("state", "joint_states", "pose", "button", "contact", "stats", "alive"
 
 def session_config(zc: ZenohConfig, *, listen: bool) -> zenoh.Config:
     """The zenoh config: the json5 file if one is given (a client's ``connect`` endpoints, when
-    given, replace the file's), else the loopback-only defaults. Either way without shared memory:
-    zenoh copies any message over 3 kB from a local peer into a 16 MB pool of the peer's, which
-    the server mapped and kept after the peer left (a client that sent four 50 kB commands and
-    quit cost the server 12 MB for good), and which an untrusted peer could rewrite under it."""
+    given, replace the file's), else the loopback-only defaults. Either way with the handshake and
+    session limits of ``zc``, and without shared memory: zenoh copies any message over 3 kB from a
+    local peer into a 16 MB pool of the peer's, which the server mapped and kept after the peer
+    left (a client that sent four 50 kB commands and quit cost the server 12 MB for good), and
+    which an untrusted peer could rewrite under it."""
     if zc.config_file:
         try:
             conf = zenoh.Config.from_file(zc.config_file)
@@ -53,6 +54,11 @@ def session_config(zc: ZenohConfig, *, listen: bool) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    # Over a config_file too: zenoh's defaults wait 10 s for a handshake and hold 100 at once, so
+    # a burst of idle TCP connections locked every new client out for those 10 s.
+    limits = {"accept_timeout": round(zc.accept_timeout_s * 1000), "accept_pending": zc.accept_pending, "max_sessions": zc.max_sessions}
+    for key, value in limits.items():
+        conf.insert_json5(f"transport/unicast/{key}", json.dumps(value))
     return conf
 
 
