@@ -1243,6 +1243,9 @@ def run_case(name: str, folder: Path, quick: bool) -> Trial:
     finally:
         t.close()
     t.traceback_count = t.tracebacks()  # before the folder goes
+    for n, what in ((t.stale, "zeroed ticks while pressing"), (t.traceback_count, "tracebacks"), (t.unanswered, "unanswered")):
+        if n:
+            t.problems.insert(0, f"{n} {what}")
     t.figure(f"{time.monotonic() - t0:.0f} s")
     return t
 
