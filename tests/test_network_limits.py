@@ -1,21 +1,74 @@
-"""What anyone who reaches the listeners may cost the server: idle TCP connections to zenoh. The
-server is the real CLI in another process; the junk comes from raw sockets here, the real clients
-from other processes."""
+"""What anyone who reaches the listeners may cost the server: the live view's scene churn, idle
+TCP connections to zenoh. The server is the real CLI in another process; the junk comes from raw
+sockets here, the real clients from other processes."""
 
+import json
 import os
 import select
 import socket
+import struct
 import subprocess
 import sys
 import textwrap
 import time
 
 from omni_server.config import ZenohConfig
+from omni_server.transport.foxglove import SCENE_RESEND_S
 
-from .test_foxglove import serving
+from .test_foxglove import decoded, serving, viewer
+from .test_hardening import rss_mb
 from .test_zenoh import endpoint, free_port
 
 ZEN = ZenohConfig()
+
+UPGRADE = (b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+           b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n")  # fmt: skip
+
+
+def handshaken(port: int, rcvbuf: int | None = None) -> socket.socket:
+    """A WebSocket connection to the view, read up to the end of the server's 101 and no further."""
+    s = socket.socket()
+    if rcvbuf:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    s.connect(("127.0.0.1", port))
+    s.sendall(UPGRADE)
+    head = b""
+    while not head.endswith(b"\r\n\r\n"):
+        head += s.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return s
+
+
+def exactly(s: socket.socket, n: int) -> bytes:
+    data = b""
+    while len(data) < n:
+        chunk = s.recv(n - len(data))
+        assert chunk, "the server ended the connection"
+        data += chunk
+    return data
+
+
+def text_frame(s: socket.socket) -> dict:
+    """The next frame the server sends, a text one, as JSON (server frames are not masked)."""
+    op, n = exactly(s, 2)
+    n &= 0x7F
+    if n >= 126:
+        (n,) = struct.unpack(">H" if n == 126 else ">Q", exactly(s, 2 if n == 126 else 8))
+    assert op == 0x81, op
+    return json.loads(exactly(s, n))
+
+
+def send_text(s: socket.socket, op: dict) -> None:
+    """A masked text frame, as a client must send (the mask of zeros leaves the bytes as they are)."""
+    data = json.dumps(op).encode()
+    size = bytes([0x80 | len(data)]) if len(data) < 126 else bytes([0x80 | 126]) + struct.pack(">H", len(data))
+    s.sendall(b"\x81" + size + bytes(4) + data)
+
+
+def channel_ids(s: socket.socket) -> dict[str, int]:
+    """topic -> channel id, from serverInfo and the advertisement that follow the handshake."""
+    assert text_frame(s)["op"] == "serverInfo"
+    return {c["topic"]: c["id"] for c in text_frame(s)["channels"]}
 
 
 def closed_by_server(socks: list[socket.socket], within: float) -> list[bool]:
@@ -37,6 +90,53 @@ def closed_by_server(socks: list[socket.socket], within: float) -> list[bool]:
 
 def fds(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def spheres(tmp_path, n: int = 4):
+    """A scene of n spheres of 1,280 triangles each: 5,120 triangles, a 370 kB scene message."""
+    objects = "".join(f'[[object]]\nname = "ball{i}"\ntype = "sphere"\nposition = [{0.03 * i - 0.045}, -0.05, -0.02]\nradius = 0.012\n\n'
+                      for i in range(n))  # fmt: skip
+    path = tmp_path / "spheres.toml"
+    path.write_text(f'[scene]\nname = "spheres"\n\n{objects}')
+    return path
+
+
+# --- the live view ---------------------------------------------------------------------------
+
+
+def test_subscribe_churn_on_the_scene_costs_the_view_no_memory_and_the_other_viewers_few_copies(tmp_path):
+    # Each subscribe sent the scene again to every viewer, and one that never reads kept every
+    # copy: 150 cycles took the server from 402 to 1,276 MB, 1,158 MB after the churner left.
+    proc, view = serving("run", "--duration", "20", "--scene", spheres(tmp_path), "--set", "zenoh.enabled=false")
+    try:
+        stuck = viewer(view, 60, tmp_path / "stuck.pkl", "stuck")  # subscribes to everything, never reads
+        assert stuck.stdout.readline().strip() == "stuck"
+        seeing = viewer(view, 60, tmp_path / "seen.pkl")
+        time.sleep(3.0)
+        before = rss_mb(proc.pid)
+        with handshaken(view) as churner:  # never reads a byte the server sends
+            scene = channel_ids(churner)["/omni0/scene"]
+            start = time.monotonic()
+            for i in range(150):
+                send_text(churner, {"op": "subscribe", "subscriptions": [{"id": i, "channelId": scene}]})
+                send_text(churner, {"op": "unsubscribe", "subscriptionIds": [i]})
+                time.sleep(0.01)
+            churn_s = time.monotonic() - start
+            time.sleep(2.0)
+            grown = rss_mb(proc.pid) - before
+        time.sleep(1.0)
+        left = rss_mb(proc.pid) - before
+        out, err = proc.communicate(timeout=120)
+        assert seeing.wait(30) == 0, seeing.stderr.read()
+    finally:
+        proc.kill()
+        stuck.kill()
+    assert proc.returncode == 0, err
+    assert grown < 30.0 and left < 30.0, f"the server grew {grown:.1f} MB, {left:.1f} MB after the churner left"
+    _, topics = decoded(tmp_path / "seen.pkl")
+    copies = len(topics.get("/omni0/scene", []))
+    # Its own subscribe's, the stuck viewer's (if it was still due), and one a second of churn.
+    assert copies <= 3 + churn_s / SCENE_RESEND_S, (copies, churn_s)
 
 
 # --- zenoh -----------------------------------------------------------------------------------

@@ -3,15 +3,16 @@ foxglove-sdk, in the recording's ROS 2 channels and types.
 
 - ``/tf``, ``/<device>/joint_states``, ``pose``, ``wrench``, ``haptics`` (the arm, tip, proxy and
   force arrow): at ``display_hz``, from ``recording/display.py`` as in a recording;
-- ``/<device>/scene``: the scene's meshes, sent again to each viewer that subscribes (a viewer
-  that connects late still sees them) and on every scene change;
+- ``/<device>/scene``: the scene's meshes, on every scene change and again when a viewer
+  subscribes (a viewer that connects late still sees them);
 - ``/<device>/ticks``: every field of the record, one tick in ``rate / tick_hz``, for plots;
 - ``/rosout``: start, faults rising and clearing, commands taken and refused.
 
 It reads the ring on its own thread every ``1 / display_hz`` s (servo/edge.py ``Feeder``), so a
 viewer costs the servo nothing and the zenoh subscribers one GIL-holding thread beside theirs.
 Each viewer's queue is the SDK's, bounded (``message_backlog_size``, oldest data dropped first).
-It takes no commands: no client publishing, no parameters, no services.
+It takes no commands: no client publishing, no parameters, no services. It takes no login either,
+so what anyone may cost it is bounded: the scene goes again at most once a second (``SceneLatch``).
 """
 
 from __future__ import annotations
@@ -35,6 +36,12 @@ log = logging.getLogger("omni_server.transport")
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 LINGER_S = 0.2
+# The SDK (0.30) cannot send to one client from Python (its Client has no sink id), so a re-sent
+# scene goes to every viewer, and each subscribe sent it to all: 150 subscribe/unsubscribe cycles
+# queued 150 copies in every viewer that did not read (402 -> 1,276 MB). At most one a second now,
+# and at most SCENE_BYTES_S of them a second, so churn costs each viewer's queue a few copies.
+SCENE_RESEND_S = 1.0
+SCENE_BYTES_S = 4e6
 
 
 class OncePerSecond(logging.Filter):
@@ -64,16 +71,15 @@ def _quiet_sdk() -> None:
 
 
 class SceneLatch(ServerListener):
-    """Sends the scene again to each viewer that subscribes to it (the SDK's other callbacks keep
-    their defaults: nothing)."""
+    """Asks for the scene again when a viewer subscribes to it; the view's thread sends it, at
+    most once in SCENE_RESEND_S (the SDK's other callbacks keep their defaults: nothing)."""
 
     def __init__(self, view: "FoxgloveView"):
         self.view = view
 
     def on_subscribe(self, client, channel) -> None:
-        view = self.view
-        if channel.topic == view.scene_topic and view.scene_message is not None:
-            view.channels["scene"].log(view.scene_message, log_time=python_monotonic_ns() + view.display.offset)
+        if channel.topic == self.view.scene_topic:
+            self.view.scene_wanted = True
 
 
 class FoxgloveView:
@@ -91,6 +97,8 @@ class FoxgloveView:
         self._throttle = Throttle()
         self._notes = None
         self.scene_message: bytes | None = None  # the latest, for each new subscriber
+        self.scene_wanted = False  # a viewer subscribed to it since it last went
+        self._scene_due = 0.0  # monotonic s: the scene may go again from then
         if fc.host not in LOOPBACK:
             log.warning("the Foxglove view listens on %s: anyone who reaches it watches the device", fc.host)
         _quiet_sdk()
@@ -123,6 +131,9 @@ class FoxgloveView:
     # -- publishing (on the Feeder's thread) ---------------------------------------------------
 
     def __call__(self, batch: np.ndarray) -> None:
+        now = time.monotonic()
+        if self.scene_wanted and now >= self._scene_due:
+            self._send_scene(python_monotonic_ns())
         # What nobody subscribes to is not built: a view served to nobody costs the fault logs.
         watched = any(self.channels[c].has_sinks() for c in VIEWS)
         for message in self.display.messages(batch, views=watched):
@@ -140,8 +151,13 @@ class FoxgloveView:
                 self._put(*self.display.log(t_ns, level, line))
 
     def _show_scene(self, t_ns: int, scene) -> None:
-        _, _, self.scene_message = message = self.display.scene(t_ns, scene)
-        self._put(*message)
+        _, _, self.scene_message = self.display.scene(t_ns, scene)
+        self._send_scene(t_ns)
+
+    def _send_scene(self, t_ns: int) -> None:
+        self.scene_wanted = False  # first: a viewer whose subscribe this clears is a sink already
+        self._put("scene", t_ns, self.scene_message)
+        self._scene_due = time.monotonic() + max(SCENE_RESEND_S, len(self.scene_message) / SCENE_BYTES_S)
 
     def _put(self, channel: str, t_ns: int, data: bytes) -> None:
         self.channels[channel].log(data, log_time=t_ns + self.display.offset)
