@@ -1,10 +1,11 @@
 """What anyone who reaches the listeners may cost the server: the live view's scene churn, idle
-TCP connections to zenoh. The server is the real CLI in another process; the junk comes from raw
-sockets here, the real clients from other processes."""
+and stuck WebSocket connections, idle TCP connections to zenoh. The server is the real CLI in
+another process; the junk comes from raw sockets here, the real clients from other processes."""
 
 import json
 import os
 import select
+import signal
 import socket
 import struct
 import subprocess
@@ -12,14 +13,14 @@ import sys
 import textwrap
 import time
 
-from omni_server.config import ZenohConfig
-from omni_server.transport.foxglove import SCENE_RESEND_S
+from omni_server.config import FoxgloveConfig, ZenohConfig
+from omni_server.transport.foxglove import SCENE_RESEND_S, SWEEP_S
 
 from .test_foxglove import decoded, serving, viewer
 from .test_hardening import rss_mb
 from .test_zenoh import endpoint, free_port
 
-ZEN = ZenohConfig()
+FOX, ZEN = FoxgloveConfig(), ZenohConfig()
 
 UPGRADE = (b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
            b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n")  # fmt: skip
@@ -137,6 +138,69 @@ def test_subscribe_churn_on_the_scene_costs_the_view_no_memory_and_the_other_vie
     copies = len(topics.get("/omni0/scene", []))
     # Its own subscribe's, the stuck viewer's (if it was still due), and one a second of churn.
     assert copies <= 3 + churn_s / SCENE_RESEND_S, (copies, churn_s)
+
+
+def test_the_view_bounds_its_connections_and_a_new_viewer_still_gets_data(tmp_path):
+    # 3,000 idle WebSocket connections held 2,121 descriptors: the SDK waits for a handshake
+    # for ever and takes any number of viewers.
+    proc, view = serving("run", "--duration", "40", "--set", "zenoh.enabled=false")
+    try:
+        time.sleep(1.0)
+        base = fds(proc.pid)
+        opened = time.monotonic()
+        raw = [socket.create_connection(("127.0.0.1", view)) for _ in range(50)]  # never a handshake
+        idle = [handshaken(view) for _ in range(FOX.max_clients - 1)]  # viewers that never subscribe
+        fresh = viewer(view, 3, tmp_path / "seen.pkl")  # the last free place: the raw ones hold none
+        assert fresh.wait(60) == 0, fresh.stderr.read()
+        assert all(closed_by_server(raw, opened + FOX.handshake_timeout_s + 3 * SWEEP_S + 1 - time.monotonic()))
+        assert not any(closed_by_server(idle, 2 * SWEEP_S))
+        more = [handshaken(view) for _ in range(12)]
+        ended = closed_by_server(more, 3 * SWEEP_S + 1)
+        held = fds(proc.pid) - base
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    _, topics = decoded(tmp_path / "seen.pkl")
+    assert len(topics["/omni0/ticks"]) > 100
+    assert sum(ended) == len(more) - 1, "the view keeps max_clients viewers, the oldest"
+    assert held <= FOX.max_clients + 2, f"the view holds {held} descriptors more"
+    assert f"the Foxglove view closed a connection: no handshake in {FOX.handshake_timeout_s:g} s" in err, err
+
+
+STALL_S = 2.0
+
+
+def test_a_viewer_that_stops_reading_is_dropped_and_one_that_reads_is_not(tmp_path):
+    proc, view = serving("run", "--duration", "12", "--set", "zenoh.enabled=false", "--set", f"foxglove.stall_timeout_s={STALL_S}")
+    try:
+        with handshaken(view, rcvbuf=4096) as stalled:  # its window closes at once
+            send_text(stalled, {"op": "subscribe", "subscriptions": [{"id": c, "channelId": c} for c in channel_ids(stalled).values()]})
+            seeing = viewer(view, 6, tmp_path / "seen.pkl")
+            time.sleep(STALL_S + 3 * SWEEP_S + 1)
+            assert closed_by_server([stalled], 10.0) == [True], "the server still sends to it"
+        assert seeing.wait(60) == 0, seeing.stderr.read()
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    _, topics = decoded(tmp_path / "seen.pkl")
+    stamps = [t for t, _ in topics["/omni0/ticks"]]
+    assert (stamps[-1] - stamps[0]) / 1e9 > 4.0, "the reading viewer was served throughout"
+    assert f"the viewer took no data for {STALL_S:g} s" in err, err
+
+
+def test_a_connection_without_a_handshake_does_not_hold_the_run_at_its_end():
+    # The SDK's stop waited for it for ever: SIGINT left `run` hanging after the loop had stopped.
+    proc, view = serving("run", "--duration", "60", "--set", "zenoh.enabled=false")
+    try:
+        with socket.create_connection(("127.0.0.1", view)):
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
 
 
 # --- zenoh -----------------------------------------------------------------------------------

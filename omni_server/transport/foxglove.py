@@ -12,13 +12,20 @@ It reads the ring on its own thread every ``1 / display_hz`` s (servo/edge.py ``
 viewer costs the servo nothing and the zenoh subscribers one GIL-holding thread beside theirs.
 Each viewer's queue is the SDK's, bounded (``message_backlog_size``, oldest data dropped first).
 It takes no commands: no client publishing, no parameters, no services. It takes no login either,
-so what anyone may cost it is bounded: the scene goes again at most once a second (``SceneLatch``).
+so what anyone may cost it is bounded: the scene goes again at most once a second (``SceneLatch``),
+and ``Gate`` holds the connections to ``[foxglove]``'s limits.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import socket
+import stat
+import struct
+import threading
 import time
+from typing import NamedTuple
 
 import foxglove
 import numpy as np
@@ -42,6 +49,8 @@ LINGER_S = 0.2
 # and at most SCENE_BYTES_S of them a second, so churn costs each viewer's queue a few copies.
 SCENE_RESEND_S = 1.0
 SCENE_BYTES_S = 4e6
+SWEEP_S = 0.5  # how often Gate looks at the connections
+STOP_GRACE_S = 1.0  # what the SDK's stop may take before the connections left are ended
 
 
 class OncePerSecond(logging.Filter):
@@ -82,6 +91,98 @@ class SceneLatch(ServerListener):
             self.view.scene_wanted = True
 
 
+# struct tcp_info (linux/tcp.h, Linux >= 4.6): its size, where the fields read are, TCP_ESTABLISHED.
+TCP_INFO_BYTES, ESTABLISHED = 160, 1
+TCP_FIELDS = {"idle_ms": ("I", 44), "acked": ("Q", 120), "unsent": ("I", 144)}  # last_data_sent, bytes_acked, notsent_bytes
+
+
+class Connection(NamedTuple):
+    fd: int
+    inode: int
+    acked: int  # bytes the peer has acknowledged: 0 until the server answered its handshake
+    unsent: int  # bytes queued for the peer that the kernel could not send yet
+    idle_ms: int  # since data last went to the peer
+
+
+def _socket_at(fd: int) -> socket.socket:
+    """A socket object on a copy of ``fd``: closing it leaves the SDK's own descriptor alone."""
+    copy = os.dup(fd)
+    try:
+        return socket.socket(fileno=copy)
+    except OSError:
+        os.close(copy)
+        raise
+
+
+def connections(port: int) -> list[Connection]:
+    """This process's established TCP connections on local ``port``: the view's, as the SDK holds them."""
+    found = []
+    for name in os.listdir("/proc/self/fd"):
+        fd = int(name)
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISSOCK(st.st_mode):
+                continue
+            with _socket_at(fd) as s:
+                if s.family not in (socket.AF_INET, socket.AF_INET6) or s.type != socket.SOCK_STREAM:
+                    continue
+                if s.getsockname()[1] != port:
+                    continue
+                info = s.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, TCP_INFO_BYTES)
+        except OSError:  # closed meanwhile
+            continue
+        if info[0] == ESTABLISHED:
+            fields = {field: struct.unpack_from(kind, info, at)[0] for field, (kind, at) in TCP_FIELDS.items()}
+            found.append(Connection(fd, st.st_ino, **fields))
+    return found
+
+
+def _shut(c: Connection) -> None:
+    """Shut ``c`` down, never close it: the SDK owns the descriptor, sees the end and drops it."""
+    try:
+        with _socket_at(c.fd) as s:
+            if os.fstat(s.fileno()).st_ino == c.inode:  # the fd was not closed and reused meanwhile
+                s.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
+
+
+class Gate:
+    """Holds the view's connections to ``[foxglove]``'s limits, which foxglove-sdk (0.30) has no
+    option or hook for: it accepts every connection, waits for a handshake for ever (3,000 idle
+    connections held 2,121 descriptors) and keeps a viewer that never reads. Every SWEEP_S it looks
+    at the process's sockets on the view's port and shuts down those past a limit: connections
+    without a handshake beyond ``max_clients`` (the oldest) or older than ``handshake_timeout_s``,
+    viewers beyond ``max_clients`` (the newest), viewers with data waiting that took none for
+    ``stall_timeout_s``."""
+
+    def __init__(self, port: int, fc: FoxgloveConfig):
+        self.port, self.fc = port, fc
+        self.first_seen: dict[int, float] = {}  # socket inode -> monotonic s
+        self._next = 0.0
+        self._throttle = Throttle(1.0)
+
+    def sweep(self, now: float) -> None:
+        if now < self._next:
+            return
+        self._next = now + SWEEP_S
+        fc, found = self.fc, connections(self.port)
+        self.first_seen = {c.inode: self.first_seen.get(c.inode, now) for c in found}
+        oldest_first = sorted(found, key=lambda c: (self.first_seen[c.inode], c.inode))
+        waiting, viewers = [c for c in oldest_first if not c.acked], [c for c in oldest_first if c.acked]
+        drop = {c: f"no handshake in {fc.handshake_timeout_s:g} s (foxglove.handshake_timeout_s)"
+                for c in waiting if now - self.first_seen[c.inode] >= fc.handshake_timeout_s}  # fmt: skip
+        drop |= {c: f"more than {fc.max_clients} in their handshake (foxglove.max_clients)" for c in waiting[: -fc.max_clients]}  # fmt: skip
+        drop |= {c: f"{fc.max_clients} viewers already (foxglove.max_clients)" for c in viewers[fc.max_clients :]}
+        drop |= {c: f"the viewer took no data for {fc.stall_timeout_s:g} s (foxglove.stall_timeout_s)"
+                 for c in viewers if c.unsent and c.idle_ms >= fc.stall_timeout_s * 1e3}  # fmt: skip
+        for c, why in drop.items():
+            _shut(c)
+            line = self._throttle.text(time.monotonic_ns(), why, f"the Foxglove view closed a connection: {why}")
+            if line is not None:
+                log.warning(line)
+
+
 class FoxgloveView:
     """Serves ``host`` (a ``Server`` or a ``Playback``) to Foxglove. The WebSocket server listens
     from construction, so a port in use is a ConfigError before the servo starts."""
@@ -109,6 +210,7 @@ class FoxgloveView:
         except Exception as e:  # the SDK raises RuntimeError with the OS's reason
             raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view on {fc.host}:{fc.port}: {describe(e)}") from None
         self.port = self.server.port
+        self.gate = Gate(self.port, fc)
         self.channels = {channel: foxglove.Channel(topic, message_encoding=ticks.MESSAGE_ENCODING, context=self.context,
                                                    schema=foxglove.Schema(name=typename, encoding=ticks.SCHEMA_ENCODING, data=definition))
                          for channel, (topic, typename, definition) in channels(device).items()}  # fmt: skip
@@ -126,12 +228,21 @@ class FoxgloveView:
         if self._notes is not None:
             self.host.notes.leave(self._notes)
         time.sleep(LINGER_S)  # the SDK sends from its own threads: let the run's last messages (its shutdown) go first
-        self.server.stop()
+        # The SDK's stop waits for every connection to end, one still in its handshake too: for
+        # ever, so one idle TCP connection held `run` after SIGTERM. What lingers is ended here.
+        stopping = threading.Thread(target=self.server.stop, name="omni-view-stop", daemon=True)
+        stopping.start()
+        stopping.join(STOP_GRACE_S)
+        while stopping.is_alive():
+            for c in connections(self.port):
+                _shut(c)
+            stopping.join(SWEEP_S / 5)
 
     # -- publishing (on the Feeder's thread) ---------------------------------------------------
 
     def __call__(self, batch: np.ndarray) -> None:
         now = time.monotonic()
+        self.gate.sweep(now)
         if self.scene_wanted and now >= self._scene_due:
             self._send_scene(python_monotonic_ns())
         # What nobody subscribes to is not built: a view served to nobody costs the fault logs.
