@@ -75,16 +75,21 @@ def channel_ids(s: socket.socket) -> dict[str, int]:
 def closed_by_server(socks: list[socket.socket], within: float) -> list[bool]:
     """For each socket, whether the server ended it within ``within`` s (what it sent is read and dropped)."""
     ended, deadline = [False] * len(socks), time.monotonic() + within
+    poller, index = select.poll(), {s.fileno(): i for i, s in enumerate(socks)}  # poll: descriptors past 1,024 too
+    for s in socks:
+        poller.register(s, select.POLLIN)
     while not all(ended):
         left = deadline - time.monotonic()
-        ready, _, _ = select.select([s for s, e in zip(socks, ended) if not e], [], [], max(left, 0.0))
-        for s in ready:
+        events = poller.poll(max(left, 0.0) * 1e3)
+        for fd, _ in events:
             try:
-                data = s.recv(1 << 16)
+                data = socks[index[fd]].recv(1 << 16)
             except ConnectionResetError:
                 data = b""
-            ended[socks.index(s)] |= not data
-        if left <= 0 and not ready:
+            if not data:
+                ended[index[fd]] = True
+                poller.unregister(fd)
+        if left <= 0 and not events:
             break
     return ended
 
