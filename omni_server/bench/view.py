@@ -10,6 +10,9 @@ process timing the state (as ``bench zenoh``):
 For each: the servo's timing, the state's latency at the zenoh subscriber, and what the reading
 viewer got (messages a second by channel, and the tick channel's latency: its wall clock on
 arrival minus the message's log time, which is the tick's time on the same clock).
+
+And ``churn``: with the dense scene (81,920 triangles) and a stuck viewer, what a client that
+subscribes to the scene and unsubscribes 150 times, never reading, costs the server's memory.
 """
 
 from __future__ import annotations
@@ -72,6 +75,22 @@ VIEWER = textwrap.dedent(
 
 KINDS = ("none", "served", "viewer", "stuck")
 
+CHURN = textwrap.dedent(
+    """
+    import asyncio, json, sys, websockets
+    async def churn():
+        async with websockets.connect(f"ws://127.0.0.1:{sys.argv[1]}", subprotocols=["foxglove.sdk.v1"], max_queue=1) as ws:
+            await ws.recv()  # serverInfo
+            scene = next(c["id"] for c in json.loads(await ws.recv())["channels"] if c["topic"].endswith("/scene"))
+            for i in range(150):  # and never reads again
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": scene}]}))
+                await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [i]}))
+                await asyncio.sleep(0.01)
+            await asyncio.sleep(2.0)
+    asyncio.run(churn())
+    """
+)
+
 
 def _viewer(port: int, out: Path, cpus: str, stuck: bool) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-c", VIEWER, str(port), str(out), "stuck" if stuck else "-", cpus], stdout=subprocess.PIPE, text=True)
@@ -113,6 +132,31 @@ def _block(config: Config, kind: str, seconds: float, tmp: Path) -> tuple[np.nda
     return np.concatenate(errors), latency, seen
 
 
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+def _churn(config: Config, tmp: Path) -> dict:
+    """The server's RSS before a churning client, and what it grew by the time the client left."""
+    cfg = replace(config, scene=replace(config.scene, path="scenes/dense_mesh.toml"), foxglove=replace(config.foxglove, host="127.0.0.1", port=0))
+    server = Server(cfg)
+    view = FoxgloveView(server, cfg.foxglove)
+    server.attach(view, interval_s=1.0 / cfg.foxglove.display_hz)
+    cpus = client_cpus(config, roaming=False)
+    server.start(duration_s=30.0)
+    stuck = _viewer(view.port, tmp / "stuck.json", cpus, stuck=True)
+    try:
+        time.sleep(2.0)
+        before = _rss_mb()
+        subprocess.run([sys.executable, "-c", CHURN, str(view.port)], check=True, timeout=60)
+        left = _rss_mb()
+    finally:
+        stuck.kill()
+        server.stop()
+    return {"rss_before_mb": before, "grown_by_the_time_it_left_mb": left - before}
+
+
 def run(config: Config, args) -> dict:
     quick = os.environ.get("OMNI_BENCH_QUICK") == "1"
     rounds, seconds = (1, 3.0) if quick else (3, 10.0)
@@ -144,4 +188,6 @@ def run(config: Config, args) -> dict:
             "state_latency_p99": result[kind]["state_latency_us"]["p99"] / none["state_latency_us"]["p99"],
         }
     result["blocks"] = {"rounds": rounds, "seconds": seconds, "order": list(KINDS)}
+    with tempfile.TemporaryDirectory() as tmp:
+        result["churn"] = _churn(config, Path(tmp))
     return result
