@@ -1180,7 +1180,7 @@ def case_second_server(t: Trial) -> None:
 
 
 def case_rss_creep(t: Trial) -> None:
-    warm, span = (15.0, 30.0) if t.quick else (30.0, 90.0)
+    warm, span = (15.0, 30.0) if t.quick else (60.0, 120.0)  # bench soak's warm-up: the allocator settles
     s = t.server(press=False, record=False, remote=False, foxglove=True)
     tap = s.client()
     tap.latest()  # a zenoh subscriber of every state, kept for the run
