@@ -424,8 +424,8 @@ def test_a_large_scene_loads_apart_without_starving_the_servo_and_a_refused_one_
         time.sleep(0.01)  # swapped in: the arena's pages for it are touched before the measurement
     two_rocks = rock + rock[rock.index("[[object]]"):].replace('name = "rock"', 'name = "rock2"')
     before = rss_mb()
-    for _ in range(2):  # read and checked in full, then refused: 163,840 triangles
-        with pytest.raises(SceneError, match="at most 100000 fit this server"):
+    for _ in range(2):  # refused at the second mesh, whose 81,920 triangles pass the 18,080 left
+        with pytest.raises(SceneError, match="more than the 18080 left of scene.max_triangles"):
             server.load_scene_text(two_rocks, "<two rocks>")
     grown = rss_mb() - before
     server.wait(60)
