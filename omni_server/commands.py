@@ -24,13 +24,14 @@ from .scene import load_scene_apart
 from .scene.schema import MATERIAL, read_material
 
 
-def checked_scene(server, text: str, source: str, scene_dir):
+def checked_scene(server, text: str, source: str, scene_dir, going=lambda: None):
     """A remote scene given as TOML text, loaded in a process of its own and checked against what
-    this server holds (objects, effects, triangles); it is not yet swapped in."""
+    this server holds (objects, effects, triangles); it is not yet swapped in. The load stops
+    with ``going()``'s exception as soon as that raises."""
     c, exchange = server.config.control, server.exchange
     limits = dataclasses.replace(server.scene_limits, max_objects=exchange.max_objects)
     scene = load_scene_apart(text, source, scene_dir, server.config.device, allow_unsafe=c.allow_unsafe_scenes,
-                             confined=True, limits=limits)  # fmt: skip
+                             going=going, confined=True, limits=limits)  # fmt: skip
     if len(scene.objects) > exchange.max_objects or len(scene.effects) > exchange.max_effects:
         raise SceneError(source, None, None, f"at most {exchange.max_objects} objects and {exchange.max_effects} effects fit this server")
     if not server.arena.fits(scene.mesh):
@@ -70,7 +71,7 @@ class SceneLoads:
 
     ``submit`` queues a load, or refuses it at once when MAX_WAITING already wait. A load is
     dropped when its client has stopped waiting, and ``close`` (the server stops) answers every
-    load not yet carried out; a load in progress then goes on, but is not swapped in."""
+    load not yet carried out; a load in progress then stops within ``loader.POLL_S``."""
 
     def __init__(self, load: Callable):
         """``load(text, source, check)``: load a scene and swap it in unless ``check()`` raises

@@ -335,9 +335,9 @@ class Server:
 
     def load_scene_text(self, text: str, source: str = "<remote scene>", check=lambda: None):
         """Check a scene given as TOML text (``commands.checked_scene``) and swap it in at the
-        next refresh, unless ``check()`` raises once it is loaded (its client gave up meanwhile:
-        ``commands.SceneLoads``); returns it."""
-        scene = commands.checked_scene(self, text, source, resolve(self.config.control.scene_dir, self.config_dir))
+        next refresh, unless ``check()`` raises while it loads or once it is loaded (its client
+        gave up meanwhile, or the server stops: ``commands.SceneLoads``); returns it."""
+        scene = commands.checked_scene(self, text, source, resolve(self.config.control.scene_dir, self.config_dir), check)
         with self._commands:  # a set_params meanwhile sees one scene with its own materials
             check()
             self.feed.swap(scene)

@@ -10,6 +10,7 @@ import dataclasses
 import pickle
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -104,22 +105,45 @@ def load_scene(path: str | Path, device: DeviceConfig | None = None, limits: Sce
 #: subscribers while it works (at 0 it raised the state's p50 latency to 1.3 ms for the 2 s of a
 #: swap), and still gets a quarter of a CPU from a busy process of niceness 0.
 LOADER_NICENESS = 5
+#: How often a load in progress asks whether it is still wanted (s), and how long it may take.
+POLL_S = 0.1
+LOAD_LIMIT_S = 600.0
 APART = "import os; os.nice({niceness}); from omni_server.scene.apart import main; main()"
 
 
-def load_scene_apart(text: str, source: str, base_dir: Path, device: DeviceConfig, **options) -> Scene:
+def load_scene_apart(text: str, source: str, base_dir: Path, device: DeviceConfig, going=lambda: None, **options) -> Scene:
     """``load_scene_text`` in a process of its own (``scene/apart.py``), for a server that must not
     stall while it loads: reading and checking meshes and building the tree hold the GIL for long
     stretches, which starved the scene thread. The child's memory goes with it, so a refused scene
     costs the server nothing. FCL's objects cannot cross processes; they are built here (quickly:
-    large meshes are boxes). What can be checked without a mesh is checked here first."""
+    large meshes are boxes). What can be checked without a mesh is checked here first.
+
+    ``going()`` is asked every ``POLL_S`` while the child works; when it raises (the server stops,
+    the client gave up), the child is killed and its exception raised: a load nobody waits for
+    must not hold a CPU for minutes."""
     read_scene_text(text, source, device, allow_unsafe=options.get("allow_unsafe", True), limits=options.get("limits", SceneLimits()))
     args = pickle.dumps((text, source, base_dir, device, options), protocol=pickle.HIGHEST_PROTOCOL)
-    child = subprocess.run([sys.executable, "-c", APART.format(niceness=LOADER_NICENESS)], input=args, capture_output=True, timeout=600)
-    if child.returncode != 0 or not child.stdout:
-        last = (child.stderr.decode(errors="replace").strip().splitlines() or ["no output"])[-1]
+    child = subprocess.Popen([sys.executable, "-c", APART.format(niceness=LOADER_NICENESS)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    started, given = time.monotonic(), args
+    try:
+        while True:
+            try:
+                out, err = child.communicate(given, timeout=POLL_S)
+                break
+            except subprocess.TimeoutExpired:
+                given = None  # once only: communicate keeps writing what it was given
+                going()
+                if time.monotonic() - started > LOAD_LIMIT_S:
+                    raise SceneError(source, None, None, f"the scene loader took more than {LOAD_LIMIT_S:g} s") from None
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    if child.returncode != 0 or not out:
+        last = (err.decode(errors="replace").strip().splitlines() or ["no output"])[-1]
         raise SceneError(source, None, None, f"the scene loader failed: {clipped(last)}")
-    kind, value = pickle.loads(child.stdout)
+    kind, value = pickle.loads(out)
     if kind == "error":
         raise value
     return dataclasses.replace(value, broadphase=Broadphase(value.tris, value.tri_offset))
