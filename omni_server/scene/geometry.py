@@ -14,7 +14,7 @@ import trimesh
 
 from ..config import clipped, read_regular, shown
 from ..errors import SceneError, describe
-from .schema import Fail, ObjectSpec
+from .schema import MAX_REACH, Fail, ObjectSpec
 
 #: Mesh file formats trimesh reads as triangle meshes here.
 MESH_FORMATS = ("stl", "obj", "ply", "glb", "off")
@@ -150,7 +150,12 @@ def world_mesh(spec: ObjectSpec, base_dir: Path, fail: Fail, confined: bool = Fa
     else:
         local = PRIMITIVES[spec.kind](spec.shape)
         what = spec.kind
-    vertices = (local.vertices * spec.scale) @ spec.rotation.T + spec.position
+    with np.errstate(over="ignore", invalid="ignore"):  # a mesh file's 1e300 is caught below, in one line
+        vertices = (local.vertices * spec.scale) @ spec.rotation.T + spec.position
+    reach = float(np.abs(vertices).max(initial=0.0))
+    if not reach <= MAX_REACH:  # NaN included
+        field = "mesh" if spec.kind == "mesh" else "scale"
+        raise fail(field, f"the {what} reaches {reach:.3g} m from the origin, past {MAX_REACH:g} m: a units mistake?")
     faces = np.asarray(local.faces)
     keep = 0.5 * np.linalg.norm(edge_cross(vertices[faces]), axis=1) >= MIN_FACE_AREA
     if not keep.any():

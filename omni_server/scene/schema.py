@@ -8,6 +8,7 @@ problem into a ``SceneError`` naming the file, the object and the dotted field.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Callable
@@ -40,9 +41,20 @@ class Field:
 MAX_FRICTION = 5.0
 
 
-def number(*, gt: float | None = None, ge: float | None = None, le: float | None = None) -> Callable[[Any], float]:
+#: How far from the device's origin a scene may reach (m). The Omni's workspace is a few tens of
+#: cm across; a length past this is a units mistake, and FCL's fitting of a box 1e154 m across
+#: fails on stderr (eigen's "too many iterations in Jacobi transform").
+MAX_REACH = 100.0
+
+
+def number(*, gt: float | None = None, ge: float | None = None, le: float | None = None,
+           reach: float = math.inf) -> Callable[[Any], float]:  # fmt: skip
+    """A finite number within the bounds given, and within ``reach`` of 0."""
+
     def parse(v):
         v = finite_number(v, Invalid)
+        if abs(v) > reach:
+            raise Invalid(f"must be within {reach:g} m of 0, got {v:g}")
         if gt is not None and not v > gt:
             raise Invalid(f"must be greater than {gt:g}, got {v:g}")
         if ge is not None and not v >= ge:
@@ -52,6 +64,10 @@ def number(*, gt: float | None = None, ge: float | None = None, le: float | None
         return v
 
     return parse
+
+
+#: A length or coordinate (m).
+length = partial(number, reach=MAX_REACH)
 
 
 def vector(n: int, **bounds) -> Callable[[Any], np.ndarray]:
@@ -150,7 +166,7 @@ def points(v) -> np.ndarray:
     """A non-empty list of [x, y, z] (m) -> (K, 3)."""
     if not isinstance(v, list) or not v:
         raise Invalid(f"must be a non-empty list of [x, y, z] points, got {shown(v)}")
-    return np.array([vector(3)(p) for p in v])
+    return np.array([vector(3, reach=MAX_REACH)(p) for p in v])
 
 
 # --- schemas ---------------------------------------------------------------------------------
@@ -164,16 +180,16 @@ SCENE = {
 
 SHAPES = {
     "mesh": {"mesh": Field(file_name)},
-    "box": {"size": Field(vector(3, gt=0.0))},
-    "sphere": {"radius": Field(number(gt=0.0))},
-    "cylinder": {"radius": Field(number(gt=0.0)), "height": Field(number(gt=0.0))},
+    "box": {"size": Field(vector(3, gt=0.0, reach=MAX_REACH))},
+    "sphere": {"radius": Field(length(gt=0.0))},
+    "cylinder": {"radius": Field(length(gt=0.0)), "height": Field(length(gt=0.0))},
     "plane": {},
 }
 
 OBJECT = {
     "name": Field(label),
     "type": Field(type_of(*SHAPES)),
-    "position": Field(vector(3), np.zeros(3)),
+    "position": Field(vector(3, reach=MAX_REACH), np.zeros(3)),
     "rpy": Field(vector(3), None),
     "quaternion": Field(quaternion, None),
     "scale": Field(scale, np.ones(3)),
@@ -188,15 +204,15 @@ MATERIAL = {
 }
 
 EFFECTS = {
-    "viscous": {"center": Field(vector(3)), "radius": Field(number(gt=0.0)), "damping": Field(number(ge=0.0))},
+    "viscous": {"center": Field(vector(3, reach=MAX_REACH)), "radius": Field(length(gt=0.0)), "damping": Field(number(ge=0.0))},
     "spring": {
-        "center": Field(vector(3)),
-        "radius": Field(number(ge=0.0), 0.0),
+        "center": Field(vector(3, reach=MAX_REACH)),
+        "radius": Field(length(ge=0.0), 0.0),
         "stiffness": Field(number(gt=0.0), limit="max_stiffness"),
     },
     "magnet": {
         "object": Field(label),
-        "radius": Field(number(gt=0.0)),
+        "radius": Field(length(gt=0.0)),
         "stiffness": Field(number(gt=0.0), limit="max_stiffness"),
     },
 }
