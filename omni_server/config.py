@@ -242,10 +242,10 @@ _SHORT = _Short()
 _SHORT.maxstring = _SHORT.maxother = QUOTE_CHARS
 
 
-def clipped(text: str) -> str:
-    """``text`` as one line of at most QUOTE_CHARS characters, for an error."""
+def clipped(text: str, limit: int = QUOTE_CHARS) -> str:
+    """``text`` as one line of at most ``limit`` characters: a quote in an error, a note."""
     text = " ".join(text.split())
-    return text if len(text) <= QUOTE_CHARS else text[: QUOTE_CHARS - 3] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def shown(value) -> str:
@@ -309,9 +309,9 @@ def read_regular(path, fail: Callable[[str], Exception], max_bytes: int, bound: 
     return b"".join(chunks)
 
 
-def read_text(path, fail: Callable[[str], Exception]) -> str:
-    """A config or scene file's text: a regular file (``read_regular``) of UTF-8."""
-    data = read_regular(path, fail, MAX_TOML_BYTES, "a TOML file may be")
+def read_text(path, fail: Callable[[str], Exception], max_bytes: int = MAX_TOML_BYTES, bound: str = "a TOML file may be") -> str:
+    """A config, scene or script file's text: a regular file (``read_regular``) of UTF-8."""
+    data = read_regular(path, fail, max_bytes, bound)
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as e:

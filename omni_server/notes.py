@@ -11,6 +11,7 @@ import collections
 
 import numpy as np
 
+from .config import clipped
 from .servo.clock import python_monotonic_ns
 
 #: A reader keeps at most this many notes it has not taken.
@@ -39,7 +40,7 @@ class Notes:
     def post(self, kind: str, level: str, text: str, data: dict | None = None) -> None:
         """``level``: info, warning or error. ``data``: what a reader needs beyond the text (a
         scene note holds its scene)."""
-        note = (python_monotonic_ns(), kind, level, cut(text), data)
+        note = (python_monotonic_ns(), kind, level, clipped(text, MAX_TEXT), data)
         for queue in self._readers:
             queue.append(note)
 
@@ -59,8 +60,3 @@ class Throttle:
             return None
         self._last[kind] = (t_ns, 0)
         return text + (f" (and {held} more since the last)" if held else "")
-
-
-def cut(text: str) -> str:
-    """``text`` in at most MAX_TEXT characters: a note, a refusal, a log line."""
-    return text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 3] + "..."

@@ -9,11 +9,14 @@ tip penetrates F / k_w.
 from __future__ import annotations
 
 import csv
+import io
+from functools import partial
 
 import numpy as np
 import trimesh
 
 from .. import kinematics as kin
+from ..config import read_text
 from ..errors import ConfigError
 
 #: Sample period of generated paths with tremor (s).
@@ -123,13 +126,14 @@ def demo(scene, start, k_hand: float, cycles: int = 400) -> np.ndarray:
     return np.concatenate(rows)
 
 
+#: A script file's largest size: rows are interpolated, so 50 MB is hours of them.
+MAX_SCRIPT_BYTES = 50_000_000
+
+
 def from_csv(path: str) -> np.ndarray:
     """Rows of t, x, y, z (s, m); a header line is allowed."""
-    try:
-        with open(path, newline="") as f:
-            data = [r for r in csv.reader(f) if r and not r[0].strip().startswith("#")]
-    except OSError as e:
-        raise ConfigError(path, "driver.sim.script_file", f"cannot read: {e}") from None
+    text = read_text(path, partial(ConfigError, path, "driver.sim.script_file"), MAX_SCRIPT_BYTES, "a script file may be")
+    data = [r for r in csv.reader(io.StringIO(text, newline="")) if r and not r[0].strip().startswith("#")]
     if data and not _is_number(data[0][0]):
         data = data[1:]
     try:

@@ -15,14 +15,15 @@ import math
 import os
 import re
 import time
+from functools import partial
 
 import numpy as np
 import zenoh
 
 from .. import commands, faults
-from ..config import ZenohConfig, shown
+from ..config import MAX_TOML_BYTES, ZenohConfig, clipped, read_regular, shown
 from ..errors import ConfigError, OmniError, describe
-from ..notes import Throttle, cut
+from ..notes import MAX_TEXT, Throttle
 from ..rendering.safety import SP
 from . import wire
 from .host import BridgeHost
@@ -41,6 +42,8 @@ def session_config(zc: ZenohConfig, *, listen: bool) -> zenoh.Config:
     left (a client that sent four 50 kB commands and quit cost the server 12 MB for good), and
     which an untrusted peer could rewrite under it."""
     if zc.config_file:
+        # zenoh would open a FIFO and wait on it for ever: a regular file only, of TOML's bound.
+        read_regular(zc.config_file, partial(ConfigError, zc.config_file, "zenoh.config_file"), MAX_TOML_BYTES, "a config file may be")
         try:
             conf = zenoh.Config.from_file(zc.config_file)
         except zenoh.ZError as e:
@@ -263,9 +266,9 @@ class ZenohBridge:
             level, line = "error", f"failed {what}: {reason}"
         self.rejected += 1
         self.server.note("refused", level, line)
-        if (shown_line := self._log_throttle.text(time.monotonic_ns(), "refused", cut(line))) is not None:
+        if (shown_line := self._log_throttle.text(time.monotonic_ns(), "refused", clipped(line, MAX_TEXT))) is not None:
             getattr(log, level)(shown_line)
-        return cut(reason)
+        return clipped(reason, MAX_TEXT)
 
     def _payload(self, payload, name: str) -> bytes:
         """The payload of command ``name`` as bytes, once remote control is known to be allowed
