@@ -24,6 +24,7 @@ from typing import Iterator
 import numpy as np
 import zenoh
 
+from . import commands
 from .config import ZenohConfig
 from .errors import OmniError
 from .transport import wire
@@ -123,9 +124,10 @@ class Client:
             return None
         return self._get("force_feedback", payload)
 
-    def load_scene(self, text: str) -> dict:
-        """Replace the server's scene with this TOML text."""
-        return self._get("cmd/scene", text.encode("utf-8"), timeout=30.0)
+    def load_scene(self, text: str, timeout: float = commands.SCENE_WAIT_S) -> dict:
+        """Replace the server's scene with this TOML text; a load not carried out within
+        ``timeout`` s is dropped by the server too."""
+        return self._get("cmd/scene", text.encode("utf-8"), timeout=timeout, parameters=f"timeout={timeout:g}")
 
     def set_params(self, max_force: float | None = None, materials: dict | None = None) -> dict:
         """Lower the force limit and/or change materials, e.g. materials={"box": {"stiffness": 300}}."""
@@ -140,8 +142,9 @@ class Client:
         """Send raw bytes to a command key and return the answer (for tools and tests)."""
         return self._get(name, payload, timeout)
 
-    def _get(self, name: str, payload: bytes | None, timeout: float = 5.0) -> dict:
-        for reply in self.session.get(self.key[name], payload=payload, timeout=timeout):  # the first answer will do
+    def _get(self, name: str, payload: bytes | None, timeout: float = 5.0, parameters: str = "") -> dict:
+        selector = f"{self.key[name]}?{parameters}" if parameters else self.key[name]
+        for reply in self.session.get(selector, payload=payload, timeout=timeout):  # the first answer will do
             if reply.ok is not None:
                 return json.loads(bytes(reply.ok.payload))
             answer = json.loads(bytes(reply.err.payload))

@@ -23,6 +23,7 @@ from numba import njit
 from .. import faults
 from ..config import Config, ConfigWarning, config_from_table
 from ..drivers.base import READ_ERROR
+from ..errors import SceneError
 from ..drivers.replay import ReplayDriver
 from ..rendering.layout import COVER, N_EFFECT, limit_materials
 from ..scene import load_scene, load_scene_text
@@ -72,9 +73,12 @@ def recorded_scene(metadata: dict, source: str, config: Config):
     try:
         scene = metadata["scene"]
         text, scene_source = scene["toml"], scene["source"]
-    except KeyError as e:
+    except (KeyError, TypeError) as e:
         raise RecordingError(source, f"holds no scene metadata ({e})") from None
-    return load_scene_text(text, scene_source, Path(scene_source).parent, config.device)
+    try:
+        return load_scene_text(text, scene_source, Path(scene_source).parent, config.device)
+    except SceneError as e:  # its meshes moved since, say: the recording is what was asked for
+        raise RecordingError(source, f"its scene cannot be rebuilt: {e}") from None
 
 
 def recorded_driver(metadata: dict) -> dict:
