@@ -4,6 +4,7 @@ and scene loads that neither outlive their clients nor hold up a shutdown. A liv
 its clients in other processes."""
 
 import json
+import re
 import os
 import signal
 import struct
@@ -11,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ from rosbags.highlevel import AnyReader
 
 from omni_server import faults
 from omni_server.config import load_config
+from omni_server.errors import OmniError, SceneError
 from omni_server.recording.reader import read
 from omni_server.server import Server
 from omni_server.transport import wire
@@ -240,14 +243,18 @@ def test_remote_scenes_of_degenerate_meshes_say_one_line_at_most_on_stderr(attac
     assert stray == [], stray
 
 
-@pytest.mark.xfail(strict=True, reason="FCL prints 'eigen: too many iterations in Jacobi transform.' on fd 2 while the "
-                   "server builds the broadphase of an object ~1e154 m across or more (scene/loader.py load_scene_apart -> "
-                   "scene/broadphase.py): the scene schema must bound sizes and positions first")  # fmt: skip
-def test_a_remote_scene_far_larger_than_any_workspace_is_refused_without_a_stray_line(capfd, tmp_path):
+@pytest.mark.parametrize("scene, refusal", [
+    ('size = [1e200, 1e200, 1e200]', "field 'size': must be within 100 m of 0, got 1e+200"),
+    ('size = [1, 1, 1]\nposition = [0, -1e154, 0]', "field 'position': must be within 100 m of 0, got -1e+154"),
+    ('size = [50, 50, 50]\nscale = 1e4', "field 'scale': the box reaches 2.5e+05 m from the origin, past 100 m"),
+])  # fmt: skip
+def test_a_remote_scene_far_larger_than_any_workspace_is_refused_without_a_stray_line(capfd, tmp_path, scene, refusal):
+    # FCL printed 'eigen: too many iterations in Jacobi transform.' on fd 2 for a box ~1e154 m across,
+    # and numpy an overflow warning.
     server = Server(load_config(None, ["zenoh.enabled=false", f"control.scene_dir={str(tmp_path)!r}"]))
     capfd.readouterr()
-    with pytest.raises(Exception):
-        server.load_scene_text('[[object]]\nname = "b"\ntype = "box"\nsize = [1e200, 1e200, 1e200]\n')
+    with pytest.raises(SceneError, match=re.escape(refusal)):
+        server.load_scene_text(f'[[object]]\nname = "b"\ntype = "box"\n{scene}\n')
     assert capfd.readouterr().err == ""
 
 
@@ -262,6 +269,13 @@ QUEUE = """
     report(first=[answer(r) for r in first])
     time.sleep(8.0)  # time enough for the late load, were it carried out
     report(scene=c.info(timeout=20.0)["scene"]["name"])
+    try:  # the server is told how long this client waits, and drops the load when it has gone
+        c.load_scene(slow.decode().replace('name = "dense_mesh"', 'name = "given_up"'), timeout=1.0)
+        report(given_up="loaded")
+    except Exception as e:
+        report(given_up=str(e))
+    time.sleep(8.0)
+    report(after_giving_up=c.info(timeout=20.0)["scene"]["name"])
     gets = [c.session.get(key, payload=slow, timeout=120.0) for _ in range(8)]
     report(sent=True)
     report(queued=[[answer(r) for r in g] for g in gets])
@@ -286,6 +300,7 @@ def queued(tmp_path_factory):
         time.sleep(1.0)
         loaders = run.descendants()
         exit_s = run.interrupt()
+        outlived = {pid for pid in loaders if Path(f"/proc/{pid}").exists()}
         out, err = client.communicate(timeout=120)
         assert client.returncode == 0, err
         reports |= json.loads(out)
@@ -296,24 +311,53 @@ def queued(tmp_path_factory):
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-    return reports, run, exit_s
+    return reports, run, exit_s, loaders, outlived
+
+
+def own_children() -> set[int]:
+    found = set()
+    for tid in os.listdir("/proc/self/task"):
+        with open(f"/proc/self/task/{tid}/children") as f:
+            found.update(int(c) for c in f.read().split())
+    return found
+
+
+def test_a_load_in_progress_is_killed_once_nobody_waits_for_it():
+    # A load in progress went on to its end, up to 600 s, after its client or the server had gone.
+    server = Server(load_config(None, ["zenoh.enabled=false", f"control.scene_dir={str(ROOT / 'scenes')!r}"]))
+    before, loaders, asked = own_children(), set(), []
+
+    def going():
+        loaders.update(own_children() - before)
+        asked.append(time.monotonic())
+        if len(asked) == 3:
+            raise OmniError("scene not loaded: the server is shutting down")
+
+    with pytest.raises(OmniError, match="shutting down"):
+        server.load_scene_text((ROOT / "scenes" / "dense_mesh.toml").read_text(), "<rock>", going)
+    assert len(loaders) == 1, loaders
+    assert not Path(f"/proc/{loaders.pop()}").exists(), "the loader was killed and reaped"
+    assert server.scene.name == "default"
 
 
 def test_a_scene_load_whose_client_stopped_waiting_is_never_carried_out(queued):
     # Each load used to be carried out when its turn came, however long its client had been gone.
-    reports, run, _ = queued
+    reports, run, *_ = queued
     assert reports["late"]["answers"] == [{"ok": False, "text": "Timeout"}], "its client was told Timeout"
     assert [a["ok"] for a in reports["first"]] == [True]
     assert reports["scene"] == "dense_mesh", "the late scene was never swapped in"
+    assert reports["given_up"].startswith("no answer on omni/omni0/cmd/scene within 1.0 s"), reports["given_up"]
+    assert reports["after_giving_up"] == "dense_mesh", "Client.load_scene's timeout reached the server"
     assert any(line.startswith("refused omni/omni0/cmd/scene: scene not loaded: its client stopped waiting after 1 s")
                for line in run.stderr_lines()), run.stderr_lines()  # fmt: skip
 
 
 def test_sigint_ends_a_run_at_once_with_scene_loads_queued(queued):
     # It ended after its 8 queued loads had run, each allowed up to 600 s.
-    reports, run, exit_s = queued
+    reports, run, exit_s, loaders, outlived = queued
     assert run.proc.returncode == 0, run.err.read_text()[-3000:]
     assert exit_s < 10.0, exit_s
+    assert loaders and not outlived, "the load in progress was killed with the run, not left to finish alone"
     reasons = sorted(json.loads(g[0]["text"])["error"] for g in reports["queued"])
     busy = "scene not loaded: busy, 2 loads already wait behind the one in progress; try again later"
     assert reasons == [busy] * 5 + ["scene not loaded: the server is shutting down"] * 3, reasons  # sorted

@@ -120,6 +120,10 @@ def test_a_fifo_or_a_device_as_config_or_scene_is_refused_at_once(tmp_path):
     assert line == f"omni-server: error: {fifo}: file is a FIFO, not a regular file"
     line = refused_in_one_line("run", "--scene", fifo, "--duration", "1", code=SceneError.exit_code, timeout=150)
     assert line == f"omni-server: error: {fifo}: scene file is a FIFO, not a regular file"
+    json5 = tmp_path / "fifo.json5"
+    os.mkfifo(json5)  # zenoh opened it and waited for a writer
+    line = refused_in_one_line("run", "--duration", "1", "--set", f"zenoh.config_file={str(json5)!r}", code=ConfigError.exit_code, timeout=150)
+    assert line == f"omni-server: error: {json5}: zenoh.config_file: is a FIFO, not a regular file"
     with pytest.raises(ConfigError, match="file is a device, not a regular file"):
         load_config("/dev/zero")
     with pytest.raises(SceneError, match="scene file is a folder, not a regular file"):
@@ -335,3 +339,20 @@ def test_a_mesh_is_named_as_the_scene_gave_it_never_as_resolved(tmp_path):
     with pytest.raises(SceneError) as e:
         load_scene_text(mesh_scene("missing.stl"), "<t>", tmp_path)
     assert "'missing.stl' not found" in str(e.value) and str(tmp_path) not in str(e.value)
+
+
+def test_a_script_file_is_a_regular_utf8_csv_or_one_line(tmp_path):
+    from omni_server.drivers.scripts import from_csv
+
+    good = tmp_path / "path.csv"
+    good.write_text("t,x,y,z\n# a comment\n0,0,0,0\n1,0.01,0.02,-0.03\n")
+    assert from_csv(str(good)).tolist() == [[0, 0, 0, 0, 0], [1, 0.01, 0.02, -0.03, 0]]
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes(b"t,x,y,z\n0,0,0,0\n# caf\xe9\n")
+    with pytest.raises(ConfigError, match=r"driver.sim.script_file: is not UTF-8 text: byte 21 \(line 3\) is 0xe9"):
+        from_csv(str(latin))
+    fifo = tmp_path / "fifo.csv"
+    os.mkfifo(fifo)  # was opened, and waited on for ever
+    line = refused_in_one_line("run", "--duration", "1", "--set", "driver.sim.script='file'", "--set", f"driver.sim.script_file={str(fifo)!r}",
+                               code=ConfigError.exit_code, timeout=300)  # fmt: skip
+    assert line == f"omni-server: error: {fifo}: driver.sim.script_file: is a FIFO, not a regular file"

@@ -162,3 +162,15 @@ def test_a_killed_recorder_leaves_all_but_the_last_second_and_recover_makes_it_w
     # The recovered file is a whole recording: it re-simulates bit for bit up to where it ends.
     r = run_cli("replay", out, "--resimulate", timeout=600)
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["bit_exact"] is True, r.stderr
+
+
+def test_a_recording_whose_meshes_have_moved_says_so_in_its_own_name(tmp_path):
+    # The error named the scene file the recording was made from, as though that had been asked for.
+    from omni_server.recording.resim import recorded_scene
+
+    text = '[[object]]\nname = "m"\ntype = "mesh"\nmesh = "gone.stl"\n'
+    metadata = {"scene": {"toml": text, "source": str(tmp_path / "lab" / "scene.toml")}}
+    with pytest.raises(RecordingError, match=r"^old\.mcap: its scene cannot be rebuilt: .*scene\.toml: object 'm': field 'mesh': .*not found"):
+        recorded_scene(metadata, "old.mcap", load_config(None))
+    with pytest.raises(RecordingError, match=r"^old\.mcap: holds no scene metadata"):
+        recorded_scene({"scene": "edited"}, "old.mcap", load_config(None))
