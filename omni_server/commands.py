@@ -48,6 +48,8 @@ MAX_WAITING = 2
 SCENE_WAIT_S = 30.0
 #: What is kept of a client's wait for the answer to travel back to it (s).
 ANSWER_S = 0.5
+#: How long a shutdown waits for the load in progress to stop (s): it is asked every 0.1 s.
+CLOSE_WAIT_S = 2.0
 
 
 @dataclasses.dataclass(eq=False)
@@ -106,6 +108,8 @@ class SceneLoads:
             self._cond.notify()
         for load in dropped:
             load.settle(error=OmniError(f"scene not loaded: {reason}"))
+        if self._thread is not None:  # its loader child is killed, not orphaned by the server's exit
+            self._thread.join(CLOSE_WAIT_S)
 
     def _check(self, load: _Load) -> None:
         """Raise if ``load`` must not be carried out (any more)."""
