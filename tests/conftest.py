@@ -1,3 +1,4 @@
+import concurrent.futures
 import os
 import subprocess
 import sys
@@ -21,6 +22,13 @@ def run_cli(*args, timeout=120, env=None, **kw) -> subprocess.CompletedProcess:
     """Run ``omni-server`` as a subprocess."""
     env = {**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"}
     return subprocess.run(cli_command(*args), capture_output=True, text=True, timeout=timeout, env=env, **kw)
+
+
+def run_cli_all(commands, timeout=120, workers=4) -> list[subprocess.CompletedProcess]:
+    """``run_cli(*args)`` for each args of ``commands``, a few at a time, in their order: each is a
+    process of its own, and most of its time is Python's imports."""
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda args: run_cli(*args, timeout=timeout), commands))
 
 
 @pytest.fixture(autouse=True)

@@ -18,7 +18,7 @@ from omni_server.recording import ticks
 from omni_server.recording.reader import RecordingError, read
 from omni_server.servo.record import TICK_DTYPE
 
-from .conftest import run_cli
+from .conftest import run_cli, run_cli_all
 from .test_zenoh import endpoint, free_port
 
 #: Long enough for a cold numba cache on a loaded machine; a command that waits for good fails.
@@ -126,13 +126,13 @@ def test_run_takes_a_positive_finite_bounded_duration(value):
 def test_what_is_no_recording_is_refused_in_one_line(files):
     reasons = {"eight": "8 bytes, too few for an MCAP file", "folder": "is not a regular file", "fifo": "is not a regular file",
                "missing": "cannot open: No such file or directory", "empty": "empty file"}  # fmt: skip
-    for name, reason in reasons.items():
-        for command in ("info", "replay", "analyze", "recover"):
-            out = ["--out", files["dir"] / f"{name}.{command}"] if command in ("analyze", "recover") else []
-            r = run_cli(command, files[name], *out, timeout=TIMEOUT)
-            line = one_line(r, RecordingError.exit_code)
-            assert line.startswith(f"omni-server: error: {files[name]}: "), (command, line)
-            assert reason in line or (command == "recover" and "nothing readable to recover" in line), (command, line)
+    cases = [(name, command) for name in reasons for command in ("info", "replay", "analyze", "recover")]
+    outs = {command: ["--out", files["dir"] / f"{name}.{command}"] if command in ("analyze", "recover") else [] for name, command in cases}
+    results = run_cli_all([(command, files[name], *outs[command]) for name, command in cases], timeout=TIMEOUT)
+    for (name, command), r in zip(cases, results):
+        line = one_line(r, RecordingError.exit_code)
+        assert line.startswith(f"omni-server: error: {files[name]}: "), (command, line)
+        assert reasons[name] in line or (command == "recover" and "nothing readable to recover" in line), (command, line)
     assert not (files["dir"] / "eight.recover").exists()  # a failed recover leaves no empty file
 
 
@@ -151,16 +151,18 @@ EDITS = [
 
 def test_a_replay_of_edited_metadata_says_what_is_wrong(files, tmp_path):
     # Were KeyError, ValueError, RecursionError and AttributeError tracebacks, or a replay of nonsense.
-    for i, ((name, key, value), reason) in enumerate(EDITS):
-        out = tmp_path / f"edited{i}.mcap"
+    outs = [tmp_path / f"edited{i}.mcap" for i in range(len(EDITS))]
+    for out, ((name, key, value), _) in zip(outs, EDITS):
 
-        def edited(record, data):
+        def edited(record, data, name=name, key=key, value=value):
             if record == name:
                 data.pop(key) if value is None else data.update({key: value})
             return data
 
         copy_recording(files["rec"], out, metadata=edited)
-        line = one_line(run_cli("replay", out, "--set", "zenoh.enabled=false", timeout=TIMEOUT), RecordingError.exit_code)
+    results = run_cli_all([("replay", out, "--set", "zenoh.enabled=false") for out in outs], timeout=TIMEOUT)
+    for out, (_, reason), r in zip(outs, EDITS, results):
+        line = one_line(r, RecordingError.exit_code)
         assert line.startswith(f"omni-server: error: {out}: {reason}"), line
 
 
@@ -243,9 +245,9 @@ def test_what_is_not_a_regular_file_is_refused_at_once(files):
         (("workspace", "--out", files["fifo.png"], "--grid", "5"), f"--out {files['fifo.png']}: is a folder, FIFO or socket"),
         (("echo", "--zenoh-config", fifo, "--duration", "1"), f"{fifo}: --zenoh-config: is not a regular file"),
     ]  # fmt: skip
-    for args, part in cases:
+    for (args, part), r in zip(cases, run_cli_all([args for args, _ in cases], timeout=TIMEOUT)):
         code = ConfigError.exit_code if "--zenoh-config" in args else UsageError.exit_code
-        line = one_line(run_cli(*args, timeout=TIMEOUT), code)
+        line = one_line(r, code)
         assert part in line, (args, line)
     line = one_line(run_cli("recover", fifo, timeout=TIMEOUT), RecordingError.exit_code)
     assert line == f"omni-server: error: {fifo}: is not a regular file"
@@ -306,8 +308,7 @@ def test_fuzzed_arguments_are_one_line_with_a_documented_code(files, tmp_path):
         (("bench", "soak", "--seconds", "-1"), usage, "--seconds"),
     ]  # fmt: skip
     failures = []
-    for args, code, named in table:
-        r = run_cli(*args, timeout=TIMEOUT)
+    for (args, code, named), r in zip(table, run_cli_all([args for args, _, _ in table], timeout=TIMEOUT)):
         lines = [line for line in r.stderr.splitlines() if line.strip() and "numba" not in line.lower()]
         if r.returncode != code or r.returncode == 1 or "Traceback" in r.stderr or len(lines) != 1 or named not in lines[0]:
             failures.append((args, r.returncode, r.stderr[-500:]))

@@ -263,18 +263,20 @@ def test_a_remote_scene_far_larger_than_any_workspace_is_refused_without_a_stray
 QUEUE = """
     slow, quick = open(sys.argv[2]).read().encode(), open(sys.argv[3]).read().encode()
     key = c.key["cmd/scene"]
+    sent = time.monotonic()
     first = c.session.get(key + "?timeout=120", payload=slow, timeout=120.0)  # however busy the machine
     time.sleep(0.5)  # the slow load is under way; this one waits behind it, for 1 s
     report(late=ask(c, "cmd/scene", quick, timeout=1.0, selector="?timeout=1"))
     report(first=[answer(r) for r in first])
-    time.sleep(8.0)  # time enough for the late load, were it carried out
+    slow_s = time.monotonic() - sent
+    time.sleep(3.0)  # time enough for the late, quick load, were it carried out
     report(scene=c.info(timeout=20.0)["scene"]["name"])
     try:  # the server is told how long this client waits, and drops the load when it has gone
         c.load_scene(slow.decode().replace('name = "dense_mesh"', 'name = "given_up"'), timeout=1.0)
         report(given_up="loaded")
     except Exception as e:
         report(given_up=str(e))
-    time.sleep(8.0)
+    time.sleep(1.5 * slow_s + 1.0)  # time enough for it, were it carried out
     report(after_giving_up=c.info(timeout=20.0)["scene"]["name"])
     gets = [c.session.get(key, payload=slow, timeout=120.0) for _ in range(8)]
     report(sent=True)
@@ -346,7 +348,7 @@ def test_a_scene_load_whose_client_stopped_waiting_is_never_carried_out(queued):
     assert reports["late"]["answers"] == [{"ok": False, "text": "Timeout"}], "its client was told Timeout"
     assert [a["ok"] for a in reports["first"]] == [True]
     assert reports["scene"] == "dense_mesh", "the late scene was never swapped in"
-    assert reports["given_up"].startswith("no answer on omni/omni0/cmd/scene within 1.0 s"), reports["given_up"]
+    assert reports["given_up"] == "scene not loaded: its client stopped waiting after 1 s", "told before its own timeout"
     assert reports["after_giving_up"] == "dense_mesh", "Client.load_scene's timeout reached the server"
     assert any(line.startswith("refused omni/omni0/cmd/scene: scene not loaded: its client stopped waiting after 1 s")
                for line in run.stderr_lines()), run.stderr_lines()  # fmt: skip

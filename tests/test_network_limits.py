@@ -107,6 +107,12 @@ def spheres(tmp_path, n: int = 4):
     return path
 
 
+def stopped(proc) -> tuple[str, str]:
+    """SIGINT to a run, then its (stdout, stderr) once it has ended."""
+    proc.send_signal(signal.SIGINT)
+    return proc.communicate(timeout=120)
+
+
 # --- the live view ---------------------------------------------------------------------------
 
 
@@ -132,7 +138,7 @@ def test_subscribe_churn_on_the_scene_costs_the_view_no_memory_and_the_other_vie
             grown = rss_mb(proc.pid) - before
         time.sleep(1.0)
         left = rss_mb(proc.pid) - before
-        out, err = proc.communicate(timeout=120)
+        out, err = stopped(proc)  # checked: no need to wait for its --duration
         assert seeing.wait(30) == 0, seeing.stderr.read()
     finally:
         proc.kill()
@@ -162,7 +168,7 @@ def test_the_view_bounds_its_connections_and_a_new_viewer_still_gets_data(tmp_pa
         more = [handshaken(view) for _ in range(12)]
         ended = closed_by_server(more, 3 * SWEEP_S + 1)
         held = fds(proc.pid) - base
-        out, err = proc.communicate(timeout=120)
+        out, err = stopped(proc)  # checked: no need to wait for its --duration
     finally:
         proc.kill()
     assert proc.returncode == 0, err
@@ -185,7 +191,7 @@ def test_a_viewer_that_stops_reading_is_dropped_and_one_that_reads_is_not(tmp_pa
             time.sleep(STALL_S + 3 * SWEEP_S + 1)
             assert closed_by_server([stalled], 10.0) == [True], "the server still sends to it"
         assert seeing.wait(60) == 0, seeing.stderr.read()
-        out, err = proc.communicate(timeout=120)
+        out, err = stopped(proc)  # checked: no need to wait for its --duration
     finally:
         proc.kill()
     assert proc.returncode == 0, err
@@ -246,7 +252,7 @@ def test_idle_tcp_connections_do_not_lock_new_zenoh_clients_out():
         assert client.returncode == 0, errors
         ended = closed_by_server(idle, opened + ZEN.accept_timeout_s + 3 - time.monotonic())
         held = fds(proc.pid) - base
-        out, err = proc.communicate(timeout=120)
+        out, err = stopped(proc)  # checked: no need to wait for its --duration
     finally:
         proc.kill()
     assert proc.returncode == 0, err

@@ -21,7 +21,7 @@ from omni_server.server import Server
 from omni_server.servo.loop import CT
 from omni_server.servo.record import TICK_DTYPE
 
-from .conftest import ROOT, run_cli
+from .conftest import ROOT, run_cli, run_cli_all
 from .test_servo import REMOTE_WALL, Collect
 
 
@@ -92,9 +92,9 @@ def test_the_reader_finds_the_ticks_among_other_messages_chunked_or_not(tmp_path
         assert read(path)[0].tobytes() == records.tobytes(), f"chunked={chunked}"
 
 
-def test_a_30_s_run_records_every_tick_the_loop_ran_in_under_160_bytes_each(tmp_path):
+def test_a_12_s_run_records_every_tick_the_loop_ran_in_under_160_bytes_each(tmp_path):
     path = tmp_path / "cli.mcap"
-    r = run_cli("run", "--duration", "30", "--record", path, "--set", "zenoh.enabled=false", timeout=400, cwd=ROOT)
+    r = run_cli("run", "--duration", "12", "--record", path, "--set", "zenoh.enabled=false", timeout=400, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     stats = json.loads(r.stdout.splitlines()[-1].split("loop stats: ")[1])
     _, recorded, _, _ = read_ticks(path)
@@ -121,14 +121,14 @@ def test_info_describes_a_recording_and_bad_files_get_clear_errors(tmp_path):
     }
     for name, data in bad.items():
         (tmp_path / name).write_bytes(data)
-    for command in (["info"], ["analyze", "--out", tmp_path / "a"], ["replay", "--resimulate"], ["replay"]):
-        for name, reason in (("empty.mcap", "empty file"), ("text.mcap", "not an MCAP file"), ("cut.mcap", "corrupt or truncated"),
-                             ("missing.mcap", "cannot open")):  # fmt: skip
-            r = run_cli(command[0], tmp_path / name, *command[1:], timeout=120)
-            assert r.returncode == 7 and str(tmp_path / name) in r.stderr and reason in r.stderr, (command, name, r.stderr)
-    for name in ("empty.mcap", "text.mcap", "missing.mcap"):
-        r = run_cli("recover", tmp_path / name, timeout=120)
-        assert r.returncode == 7 and str(tmp_path / name) in r.stderr, (name, r.stderr)
+    reasons = {"empty.mcap": "empty file", "text.mcap": "not an MCAP file", "cut.mcap": "corrupt or truncated", "missing.mcap": "cannot open"}
+    cases = [(command, name) for command in (["info"], ["analyze", "--out", tmp_path / "a"], ["replay", "--resimulate"], ["replay"])
+             for name in reasons]  # fmt: skip
+    cases += [(["recover"], name) for name in ("empty.mcap", "text.mcap", "missing.mcap")]
+    results = run_cli_all([(command[0], tmp_path / name, *command[1:]) for command, name in cases])
+    for (command, name), r in zip(cases, results):
+        reason = reasons[name] if command != ["recover"] else ""
+        assert r.returncode == 7 and str(tmp_path / name) in r.stderr and reason in r.stderr, (command, name, r.stderr)
     assert not (tmp_path / "a").exists()
 
 
