@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Callable
 
 from . import __version__, drivers
-from .config import Config, ConfigWarning, load_config
+from .config import Config, load_config
 from .drivers.settings import OPERATORS, SCRIPTS
-from .errors import ConfigError, OmniError, SceneError, UsageError, describe
+from .errors import ConfigError, OmniError, OmniWarning, SceneError, UsageError, describe
 
 #: The longest a run, an echo or a soak may be told to last (s): 116 days, and far from where a
 #: tick count or a deadline in ns overflows.
@@ -555,12 +555,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _config_warnings_as_lines(shown):
-    """A ``warnings.showwarning`` that prints a ``ConfigWarning`` (a config key that moved) as one
-    line, like the CLI's other warnings, and hands every other warning to ``shown``."""
+def _warnings_as_lines(shown):
+    """A ``warnings.showwarning`` that prints the server's own warnings (``OmniWarning``: a config
+    key that moved, faces dropped from a mesh) as one line, like the CLI's other warnings, and
+    hands every other warning to ``shown``."""
 
     def show(message, category, filename, lineno, file=None, line=None):
-        if issubclass(category, ConfigWarning):
+        if issubclass(category, OmniWarning):
             print(f"omni-server: warning: {message}", file=sys.stderr)
         else:
             shown(message, category, filename, lineno, file, line)
@@ -576,8 +577,8 @@ def main(argv: list[str] | None = None) -> int:
     # Config warnings come from any config loaded while the command runs: the one given here, or
     # a recording's (replay --resimulate).
     with warnings.catch_warnings():
-        warnings.simplefilter("always", ConfigWarning)
-        warnings.showwarning = _config_warnings_as_lines(warnings.showwarning)
+        warnings.simplefilter("always", OmniWarning)
+        warnings.showwarning = _warnings_as_lines(warnings.showwarning)
         try:
             config = load_config(args.config, [*args.overrides, *_run_overrides(args)])
             return args.handler(config, args)

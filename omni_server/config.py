@@ -31,7 +31,7 @@ from . import drivers
 from .device import MODELS, DeviceModel
 from .bounded import MAX_DEPTH, excess
 from .drivers.settings import OpenHapticsSettings, SimSettings
-from .errors import ConfigError, describe
+from .errors import ConfigError, OmniWarning, describe
 from .kinematics import Arm
 from .setting import setting
 
@@ -39,7 +39,7 @@ DEFAULTS_SOURCE = "<built-in defaults>"
 SET_SOURCE = "--set"
 
 
-class ConfigWarning(UserWarning):
+class ConfigWarning(OmniWarning):
     """A config that loads but should be changed: it uses a key that moved (``MOVED``)."""
 
 

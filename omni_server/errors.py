@@ -7,6 +7,11 @@ Each class carries the process exit code the CLI uses for it, so a script drivin
 from __future__ import annotations
 
 
+class OmniWarning(UserWarning):
+    """What a user should know that does not stop the command (a config key that moved, faces
+    dropped from a mesh); the CLI prints it as one line."""
+
+
 class OmniError(Exception):
     """Root of every error omni_server raises on purpose."""
 

@@ -14,7 +14,7 @@ from omni_server.kinematics import inverse
 from omni_server.rendering import layout
 from omni_server.scene import load_scene, load_scene_text
 
-from .conftest import ROOT
+from .conftest import ROOT, run_cli
 
 SHIPPED = sorted((ROOT / "scenes").glob("*.toml"))
 CONVEX = ("box", "sphere", "cylinder")
@@ -153,6 +153,16 @@ def test_degenerate_faces_are_dropped_with_a_warning(tmp_path):
         s = load_scene(path)
     assert str(path) in str(caught[0].message) and "'tet'" in str(caught[0].message)
     assert len(s.tris) == 4 and s.objects[0].closed and s.objects[0].mesh.volume > 0
+
+
+def test_the_cli_says_a_dropped_face_in_one_line(tmp_path):
+    # It was Python's two-line warning, with the source line that raised it.
+    obj = TETRA_OBJ + "v 2 0 0\nf 1 2 5\n"
+    path = write(tmp_path, '[[object]]\nname = "tet"\ntype = "mesh"\nmesh = "t.obj"\nscale = 0.02\nposition = [0, -0.06, -0.02]\n', {"t.obj": obj})
+    r = run_cli("run", "--scene", path, "--duration", "0.5", "--set", "zenoh.enabled=false", timeout=300)
+    assert r.returncode == 0, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"omni-server: warning: {path}: object 'tet': dropped 1 degenerate face(s)"), lines
 
 
 @pytest.mark.parametrize("flipped", [["f 1 3 2"], ["f 1 3 2", "f 1 2 4", "f 1 4 3", "f 2 3 4"]], ids=["one", "all"])

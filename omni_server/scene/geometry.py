@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from ..config import clipped, read_regular, shown
-from ..errors import SceneError, describe
+from ..errors import OmniWarning, SceneError, describe
 from .schema import MAX_REACH, Fail, ObjectSpec
 
 #: Mesh file formats trimesh reads as triangle meshes here.
@@ -162,7 +162,7 @@ def world_mesh(spec: ObjectSpec, base_dir: Path, fail: Fail, confined: bool = Fa
         raise fail("mesh" if spec.kind == "mesh" else "scale", f"every face of the {what} is degenerate")
     if not keep.all():
         dropped = f"dropped {np.count_nonzero(~keep)} degenerate face(s) (area < {MIN_FACE_AREA:g} m^2) of the {what}"
-        warnings.warn(str(fail(None, dropped)))
+        warnings.warn(str(fail(None, dropped)), OmniWarning)
     mesh = trimesh.Trimesh(vertices, faces[keep], process=False)
     mesh.remove_unreferenced_vertices()
     watertight = mesh.is_watertight
