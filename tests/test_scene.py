@@ -2,6 +2,7 @@
 
 import json
 import math
+import warnings
 
 import fcl
 import numpy as np
@@ -153,6 +154,17 @@ def test_degenerate_faces_are_dropped_with_a_warning(tmp_path):
         s = load_scene(path)
     assert str(path) in str(caught[0].message) and "'tet'" in str(caught[0].message)
     assert len(s.tris) == 4 and s.objects[0].closed and s.objects[0].mesh.volume > 0
+
+
+def test_vertices_beyond_any_scale_are_refused_before_anything_overflows(tmp_path, capfd):
+    # numpy warned on stderr from trimesh's vertex merging ("invalid value encountered in cast").
+    obj = TETRA_OBJ.replace("v 1 0 0", "v 3e158 0 0")
+    path = write(tmp_path, '[[object]]\nname = "far"\ntype = "mesh"\nmesh = "t.obj"\nscale = 1e-6\n', {"t.obj": obj})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(SceneError, match=r"'t.obj' has a vertex 3e\+158 from its origin: no scale brings it within 100 m"):
+            load_scene(path)
+    assert capfd.readouterr().err == ""
 
 
 def test_the_cli_says_a_dropped_face_in_one_line(tmp_path):

@@ -14,7 +14,7 @@ import trimesh
 
 from ..config import clipped, read_regular, shown
 from ..errors import OmniWarning, SceneError, describe
-from .schema import MAX_REACH, Fail, ObjectSpec
+from .schema import MAX_REACH, MIN_SCALE, Fail, ObjectSpec
 
 #: Mesh file formats trimesh reads as triangle meshes here.
 MESH_FORMATS = ("stl", "obj", "ply", "glb", "off")
@@ -130,6 +130,8 @@ def read_mesh(path: Path, fail: Fail, shown_as: str, max_bytes: int = 1 << 62, m
         raise fail("mesh", f"{shown_as} holds no triangles (empty, or not a {fmt} mesh)")
     if not np.isfinite(mesh.vertices).all():
         raise fail("mesh", f"{shown_as} has NaN or infinite vertex coordinates")
+    if (far := float(np.abs(mesh.vertices).max())) > MAX_REACH / MIN_SCALE:  # before merging, which overflows on them
+        raise fail("mesh", f"{shown_as} has a vertex {far:.3g} from its origin: no scale brings it within {MAX_REACH:g} m")
     # STL repeats every vertex per face; merging lets is_watertight see the shared edges.
     mesh.merge_vertices(merge_tex=True, merge_norm=True)
     return mesh
