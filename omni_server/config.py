@@ -206,7 +206,7 @@ class FoxgloveConfig:
     port: int = setting(8765, ge=0, le=65535, doc="TCP port (0: any free one, said at start)")
     tick_hz: float = setting(250.0, gt=0.0, le=4000.0, doc="rate of the tick channel, every tick's fields for plots (Hz)")
     display_hz: float = setting(60.0, ge=1.0, le=250.0, doc="rate of the 3D view's channels (Hz)")
-    max_clients: int = setting(8, ge=1, le=256, doc="most viewers at once; a connection beyond them is closed")
+    max_clients: int = setting(8, ge=1, le=256, doc="most viewers at once; beyond them, those longest without data are closed")
     handshake_timeout_s: float = setting(5.0, gt=0.0, le=60.0, doc="a connection that has not completed its WebSocket handshake in this long is closed (s)")
     stall_timeout_s: float = setting(10.0, gt=0.0, le=600.0, doc="a viewer that has taken no data for this long while some waits for it is closed (s)")
 

@@ -290,7 +290,7 @@ def queued(tmp_path_factory):
     once, and SIGINT a second later."""
     folder = tmp_path_factory.mktemp("queued")
     run = LiveRun(folder, "--script", "press", "--duration", "600", "--set", f"control.scene_dir={str(ROOT / 'scenes')!r}")
-    loaders = set()
+    loaders, outlived = set(), set()
     try:
         # The rock's 81,920 triangles take seconds to load.
         client = run.client(QUEUE, ROOT / "scenes" / "dense_mesh.toml", ROOT / "scenes" / "thin_plate.toml")
@@ -308,7 +308,7 @@ def queued(tmp_path_factory):
         reports |= json.loads(out)
     finally:
         run.proc.kill()
-        for pid in loaders:  # the loader of the load in progress, if it outlived the run
+        for pid in outlived:  # the loader of the load in progress, if it outlived the run
             try:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:

@@ -167,6 +167,7 @@ def test_the_view_bounds_its_connections_and_a_new_viewer_still_gets_data(tmp_pa
         assert not any(closed_by_server(idle, 2 * SWEEP_S))
         more = [handshaken(view) for _ in range(12)]
         ended = closed_by_server(more, 3 * SWEEP_S + 1)
+        idle_ended = closed_by_server(idle, 1.0)
         held = fds(proc.pid) - base
         out, err = stopped(proc)  # checked: no need to wait for its --duration
     finally:
@@ -174,7 +175,8 @@ def test_the_view_bounds_its_connections_and_a_new_viewer_still_gets_data(tmp_pa
     assert proc.returncode == 0, err
     _, topics = decoded(tmp_path / "seen.pkl")
     assert len(topics["/omni0/ticks"]) > 100
-    assert sum(ended) == len(more) - 1, "the view keeps max_clients viewers, the oldest"
+    # Past max_clients, those longest without data go: the first idle viewers, then the earliest of the rest.
+    assert all(idle_ended) and sum(ended) == len(more) - FOX.max_clients, (idle_ended, ended)
     assert held <= FOX.max_clients + 2, f"the view holds {held} descriptors more"
     assert f"the Foxglove view closed a connection: no handshake in {FOX.handshake_timeout_s:g} s" in err, err
 

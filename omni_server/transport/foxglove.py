@@ -153,8 +153,8 @@ class Gate:
     connections held 2,121 descriptors) and keeps a viewer that never reads. Every SWEEP_S it looks
     at the process's sockets on the view's port and shuts down those past a limit: connections
     without a handshake beyond ``max_clients`` (the oldest) or older than ``handshake_timeout_s``,
-    viewers beyond ``max_clients`` (the newest), viewers with data waiting that took none for
-    ``stall_timeout_s``."""
+    viewers beyond ``max_clients`` (those longest without data), viewers with data waiting that
+    took none for ``stall_timeout_s``."""
 
     def __init__(self, port: int, fc: FoxgloveConfig):
         self.port, self.fc = port, fc
@@ -173,7 +173,11 @@ class Gate:
         drop = {c: f"no handshake in {fc.handshake_timeout_s:g} s (foxglove.handshake_timeout_s)"
                 for c in waiting if now - self.first_seen[c.inode] >= fc.handshake_timeout_s}  # fmt: skip
         drop |= {c: f"more than {fc.max_clients} in their handshake (foxglove.max_clients)" for c in waiting[: -fc.max_clients]}  # fmt: skip
-        drop |= {c: f"{fc.max_clients} viewers already (foxglove.max_clients)" for c in viewers[fc.max_clients :]}
+        # Past the limit, the viewers that went longest without data go first: a viewer served
+        # its subscriptions never waits long, so connections opened and left idle cannot lock it out.
+        by_idle = sorted(viewers, key=lambda c: (-c.idle_ms, -self.first_seen[c.inode]))
+        drop |= {c: f"{fc.max_clients} viewers already (foxglove.max_clients), and it had the longest without data"
+                 for c in by_idle[: max(0, len(viewers) - fc.max_clients)]}  # fmt: skip
         drop |= {c: f"the viewer took no data for {fc.stall_timeout_s:g} s (foxglove.stall_timeout_s)"
                  for c in viewers if c.unsent and c.idle_ms >= fc.stall_timeout_s * 1e3}  # fmt: skip
         for c, why in drop.items():
