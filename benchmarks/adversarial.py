@@ -50,10 +50,11 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from omni_server import faults  # noqa: E402
+from omni_server.config import clipped  # noqa: E402
 from omni_server.client import Client  # noqa: E402
 from omni_server.recording.reader import read  # noqa: E402
 from omni_server.transport import wire  # noqa: E402
-from tests.conftest import cli_command  # noqa: E402
+from tests.conftest import cli_command, descendants  # noqa: E402
 from tests.test_hardening import rss_mb  # noqa: E402
 from tests.test_zenoh import endpoint, free_port  # noqa: E402
 
@@ -100,30 +101,6 @@ def parsed(text: str) -> dict:
     except ValueError:
         return {}
     return got if isinstance(got, dict) else {}
-
-
-def short(text: str, n: int = 90) -> str:
-    text = " ".join(text.split())
-    return text if len(text) <= n else text[: n - 3] + "..."
-
-
-def descendants(pid: int) -> list[int]:
-    """Every process below ``pid``, from /proc's children lists."""
-    found, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            tids = os.listdir(f"/proc/{p}/task")
-        except OSError:
-            continue
-        for tid in tids:
-            try:
-                kids = [int(k) for k in Path(f"/proc/{p}/task/{tid}/children").read_text().split()]
-            except OSError:
-                continue
-            found += kids
-            todo += kids
-    return found
 
 
 def cmdline(pid: int) -> str:
@@ -274,7 +251,7 @@ class Served(Proc):
         self._client: Client | None = None
         if not self.wait_line(r"^first tick", START_S):
             log(f"{trial.name}/{name}: no first tick")
-            trial.fail(f"{name} did not start: " + short((nonempty(self.err()) or [f"exit {self.rc}"])[-1]))
+            trial.fail(f"{name} did not start: " + clipped((nonempty(self.err()) or [f"exit {self.rc}"])[-1]))
             raise CaseAbort
         log(f"{trial.name}/{name}: first tick")
         if foxglove:
@@ -439,7 +416,7 @@ class Trial:
         try:
             records, _, _ = read(server.record)
         except Exception as e:
-            self.fail(f"recording unreadable: {short(str(e), 60)}")
+            self.fail(f"recording unreadable: {clipped(str(e), 60)}")
             return {}
         return self.pressing(records, "recording")
 
@@ -678,7 +655,7 @@ def large_scene(t: Trial, record: bool) -> None:
     t.wait_pressing(s)
     p = t.cli("load-scene", scenes["largest"], "--connect", s.endpoint, timeout=120)
     loaded = p.rc == 0 and parsed(p.out()).get("scene", {}).get("triangles")
-    t.check(bool(loaded), f"load-scene exit {p.rc}: {short(p.err(), 60)}")
+    t.check(bool(loaded), f"load-scene exit {p.rc}: {clipped(p.err(), 60)}")
     time.sleep(4.0)  # pressing with it active
     active = s.client().info(timeout=5.0)["scene"]["name"]
     t.check(active == "largest_legal", f"scene {active!r} active, not the loaded one")
@@ -713,7 +690,7 @@ def case_oversize_scene(t: Trial) -> None:
     s.stop()
     t.recorded(s)
     t.done = "press; load-scene of 409,614 triangles (limit 400,000)"
-    t.figure(f"refused in {p.seconds or 0:.1f} s: {short(p.err(), 70)}")
+    t.figure(f"refused in {p.seconds or 0:.1f} s: {clipped(p.err(), 70)}")
 
 
 def case_busy(t: Trial) -> None:
@@ -815,7 +792,7 @@ def case_sigint_loads(t: Trial) -> None:
     try:
         loaded = [m["name"] for k, m in sorted(read(s.record)[2].items()) if k.startswith("scene.")]  # every scene swapped in
     except Exception as e:
-        loaded = [f"(unreadable: {short(str(e), 40)})"]
+        loaded = [f"(unreadable: {clipped(str(e), 40)})"]
     # Eight loads of the largest scene queued, then SIGINT.
     big = large_scenes(ASSETS / "large")["largest"].read_bytes()
     s = t.server(remote=True, record=False, scene_dir=ASSETS / "large")
@@ -1013,7 +990,7 @@ def case_symlink_loop(t: Trial) -> None:
     s.stop()
     said = p.err() + p.out() + body.decode(errors="replace")
     t.done = "load-scene of a mesh that is a symlink loop inside the scene folder"
-    t.figure(f"exit {p.rc}: {short(p.err(), 80)}")
+    t.figure(f"exit {p.rc}: {clipped(p.err(), 80)}")
     t.check(p.rc == 6 and kind == "err", f"load-scene exit {p.rc}, reply {kind}")
     t.check(str(t.tmp) not in said and str(t.tmp.resolve()) not in said, "the reply names a server path")
 
@@ -1083,7 +1060,7 @@ def case_stray_stderr(t: Trial) -> None:
     t.figure(f"run --scene exit {local.rc}, load-scene exit {remote.rc}; stray lines "
              + ", ".join(f"{name} {len(lines)}" for name, lines in stray.items()))
     for name, lines in stray.items():
-        t.check(not lines, f"{name}: {len(lines)} stray lines ({short(lines[0], 40) if lines else ''})")
+        t.check(not lines, f"{name}: {len(lines)} stray lines ({clipped(lines[0], 40) if lines else ''})")
 
 
 def case_zenoh_idle(t: Trial) -> None:
@@ -1095,7 +1072,7 @@ def case_zenoh_idle(t: Trial) -> None:
     socks, failed = idle_connections(port, n)
     fresh = t.helper("-c", CONNECTS, s.endpoint, 20)
     fresh.finish(60.0)
-    got = json.loads(nonempty(fresh.out())[-1]) if nonempty(fresh.out()) else {"error": short(fresh.err(), 60)}
+    got = json.loads(nonempty(fresh.out())[-1]) if nonempty(fresh.out()) else {"error": clipped(fresh.err(), 60)}
     held = peak.stop()
     for sock in socks:
         sock.close()
@@ -1113,7 +1090,7 @@ def case_zenoh_idle(t: Trial) -> None:
 def case_replay_speed0(t: Trial) -> None:
     p = t.cli("replay", base_recording(t), "--speed", "0", "--set", f'zenoh.listen=["{endpoint(free_port())}"]', timeout=60)
     t.done = "replay --speed 0"
-    t.figure(f"exit {p.rc} in {p.seconds or 0:.1f} s: {short(p.err() or p.out(), 70)}")
+    t.figure(f"exit {p.rc} in {p.seconds or 0:.1f} s: {clipped(p.err() or p.out(), 70)}")
     t.check(p.rc not in (0, None), "played (speed 0 taken as 1)")
     t.check(p.one_line(), "more than one line")
 
@@ -1121,7 +1098,7 @@ def case_replay_speed0(t: Trial) -> None:
 def case_duration_negative(t: Trial) -> None:
     p = t.cli("run", "--duration", "-1", "--set", "zenoh.enabled=false", timeout=30, quiet=True)
     t.done = "run --duration -1"
-    t.figure(f"exit {p.rc}: {short(p.err(), 70)}" if not p.hung else "still running after 30 s")
+    t.figure(f"exit {p.rc}: {clipped(p.err(), 70)}" if not p.hung else "still running after 30 s")
     t.check(not p.hung, "never stops")
     t.check(p.hung or p.rc in (2, 3), f"exit {p.rc}")
     t.check(p.one_line(), "more than one line")
@@ -1130,7 +1107,7 @@ def case_duration_negative(t: Trial) -> None:
 def case_echo_unreachable(t: Trial) -> None:
     p = t.cli("echo", "--connect", "tcp/127.0.0.1:1", "--duration", "5", timeout=60)
     t.done = "echo --connect tcp/127.0.0.1:1 --duration 5"
-    t.figure(f"exit {p.rc} in {p.seconds or 0:.1f} s: {short(p.err() or p.out() or '(nothing)', 70)}")
+    t.figure(f"exit {p.rc} in {p.seconds or 0:.1f} s: {clipped(p.err() or p.out() or '(nothing)', 70)}")
     t.check(p.rc not in (0, None), f"exit {p.rc} with nobody there")
     t.check(p.one_line(), "more than one line")
 
@@ -1176,7 +1153,7 @@ def case_second_server(t: Trial) -> None:
         t.check(missed <= 0.005 * ticks, f"the {name} missed {missed} of {ticks}")
     warned = [line for line in nonempty(second.err()) if "warning" in line]
     t.done = "two pressing servers at once on this machine"
-    t.figure(", ".join(figures) + (f"; the second warned: {short(warned[0], 60)}" if warned else ""))
+    t.figure(", ".join(figures) + (f"; the second warned: {clipped(warned[0], 60)}" if warned else ""))
 
 
 def case_rss_creep(t: Trial) -> None:
@@ -1239,7 +1216,7 @@ def run_case(name: str, folder: Path, quick: bool) -> Trial:
     except CaseAbort:
         pass
     except Exception as e:  # the script's own failure in this case: reported, the others go on
-        t.fail(f"the case itself failed: {type(e).__name__}: {short(str(e), 60)}")
+        t.fail(f"the case itself failed: {type(e).__name__}: {clipped(str(e), 60)}")
     finally:
         t.close()
     t.traceback_count = t.tracebacks()  # before the folder goes

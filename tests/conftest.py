@@ -24,6 +24,26 @@ def run_cli(*args, timeout=120, env=None, **kw) -> subprocess.CompletedProcess:
     return subprocess.run(cli_command(*args), capture_output=True, text=True, timeout=timeout, env=env, **kw)
 
 
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid``, from /proc's lists of each thread's children."""
+    found, todo = set(), [pid]
+    while todo:
+        parent = todo.pop()
+        try:
+            tasks = os.listdir(f"/proc/{parent}/task")
+        except OSError:
+            continue
+        for tid in tasks:
+            try:
+                with open(f"/proc/{parent}/task/{tid}/children") as f:
+                    children = [int(c) for c in f.read().split()]
+            except OSError:
+                continue
+            found.update(children)
+            todo.extend(children)
+    return found
+
+
 def run_cli_all(commands, timeout=120, workers=4) -> list[subprocess.CompletedProcess]:
     """``run_cli(*args)`` for each args of ``commands``, a few at a time, in their order: each is a
     process of its own, and most of its time is Python's imports."""

@@ -25,7 +25,7 @@ from omni_server.recording.reader import read
 from omni_server.server import Server
 from omni_server.transport import wire
 
-from .conftest import ROOT, cli_command
+from .conftest import ROOT, cli_command, descendants
 from .test_zenoh import endpoint, free_port
 
 #: What the server's own stderr lines start with: its refusals and its warnings and errors.
@@ -59,22 +59,7 @@ class LiveRun:
         return time.monotonic() - t0
 
     def descendants(self) -> set[int]:
-        found, todo = set(), [self.proc.pid]
-        while todo:
-            pid = todo.pop()
-            try:
-                tasks = os.listdir(f"/proc/{pid}/task")
-            except FileNotFoundError:
-                continue
-            for tid in tasks:
-                try:
-                    with open(f"/proc/{pid}/task/{tid}/children") as f:
-                        children = [int(c) for c in f.read().split()]
-                except FileNotFoundError:
-                    continue
-                found.update(children)
-                todo.extend(children)
-        return found
+        return descendants(self.proc.pid)
 
     def stderr_lines(self) -> list[str]:
         return [line for line in self.err.read_text().splitlines() if line.strip()]
@@ -316,21 +301,13 @@ def queued(tmp_path_factory):
     return reports, run, exit_s, loaders, outlived
 
 
-def own_children() -> set[int]:
-    found = set()
-    for tid in os.listdir("/proc/self/task"):
-        with open(f"/proc/self/task/{tid}/children") as f:
-            found.update(int(c) for c in f.read().split())
-    return found
-
-
 def test_a_load_in_progress_is_killed_once_nobody_waits_for_it():
     # A load in progress went on to its end, up to 600 s, after its client or the server had gone.
     server = Server(load_config(None, ["zenoh.enabled=false", f"control.scene_dir={str(ROOT / 'scenes')!r}"]))
-    before, loaders, asked = own_children(), set(), []
+    before, loaders, asked = descendants(os.getpid()), set(), []
 
     def going():
-        loaders.update(own_children() - before)
+        loaders.update(descendants(os.getpid()) - before)
         asked.append(time.monotonic())
         if len(asked) == 3:
             raise OmniError("scene not loaded: the server is shutting down")
