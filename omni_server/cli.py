@@ -270,7 +270,7 @@ def _view(host, config: Config):
 def _client(config: Config, args):
     import zenoh
 
-    from .transport.bridge import zenoh_reason
+    from .transport.session import zenoh_reason
 
     given = args.zenoh_config
     if given and os.path.exists(given) and not os.path.isfile(given):  # zenoh would wait on a FIFO for good
@@ -498,7 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub.set_defaults(handler=handler)
         return sub
 
-    from .transport.bridge import TOPICS
+    from .transport.session import TOPICS
 
     echo = client_command("echo", "print a topic's messages, decoded", _cmd_echo)
     echo.add_argument("topic", nargs="?", default="state", choices=[t for t in TOPICS if not t.startswith("cmd")])

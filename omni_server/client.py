@@ -24,11 +24,10 @@ from typing import Iterator
 import numpy as np
 import zenoh
 
-from . import commands
 from .config import ZenohConfig
 from .errors import OmniError
 from .transport import wire
-from .transport.bridge import keys, session_config
+from .transport.session import keys, session_config
 
 
 class CommandRefused(OmniError):
@@ -124,7 +123,7 @@ class Client:
             return None
         return self._get("force_feedback", payload)
 
-    def load_scene(self, text: str, timeout: float = commands.SCENE_WAIT_S) -> dict:
+    def load_scene(self, text: str, timeout: float = wire.SCENE_WAIT_S) -> dict:
         """Replace the server's scene with this TOML text; a load not carried out within
         ``timeout`` s is dropped by the server too."""
         return self._get("cmd/scene", text.encode("utf-8"), timeout=timeout, parameters=f"timeout={timeout:g}")

@@ -41,11 +41,6 @@ def checked_scene(server, text: str, source: str, scene_dir, going=lambda: None)
 
 #: Remote scene loads that may wait behind the one in progress; one more is refused at once.
 MAX_WAITING = 2
-#: How long a remote scene's client waits for its answer (s), unless its query says
-#: (``cmd/scene?timeout=S``); omni_server.client waits this long. A load not carried out by then
-#: is dropped: its client has been told Timeout, and a scene swapped in under nobody's command
-#: would surprise the hand on the device.
-SCENE_WAIT_S = 30.0
 #: What is kept of a client's wait for the answer to travel back to it (s).
 ANSWER_S = 0.5
 #: How long a shutdown waits for the load in progress to stop (s): it is asked every 0.1 s.

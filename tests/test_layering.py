@@ -110,3 +110,16 @@ def test_drivers_never_import_the_servo():
     for path, package in package_files("drivers"):
         for module in imported(path, package):
             assert not module.startswith("omni_server.servo"), f"{path.name} imports {module}"
+
+
+def test_a_client_and_the_cli_start_without_the_server_side():
+    # Every client command and every refusal of the CLI imported trimesh through the bridge (1 s of
+    # each process's 1.5 s): a client needs the session settings and the wire format only.
+    import subprocess
+    import sys
+
+    probe = "import sys, omni_server.client, omni_server.cli; print(sorted(sys.modules))"
+    loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    for module in ("trimesh", "omni_server.scene", "omni_server.commands", "omni_server.server", "omni_server.transport.bridge"):
+        assert f"'{module}'" not in loaded, module
+    assert "'omni_server.transport.session'" in loaded  # the check saw the client's imports

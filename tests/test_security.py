@@ -12,7 +12,7 @@ import zenoh
 
 from omni_server.client import Client, CommandRefused
 from omni_server.transport import wire
-from omni_server.transport.bridge import exposed_without_login
+from omni_server.transport.session import exposed_without_login
 
 from .conftest import ROOT, cli_command, run_cli
 from .test_zenoh import endpoint, free_port

@@ -31,7 +31,7 @@ JUNK = textwrap.dedent(
     """
     import sys, zenoh
     from omni_server.config import ZenohConfig
-    from omni_server.transport.bridge import keys, session_config
+    from omni_server.transport.session import keys, session_config
     zc = ZenohConfig(connect=(sys.argv[1],), listen=())
     k = keys(zc)
     payloads = [b"", b"\\x00" * 7, b"{" * 5000, b" " * 1_000_000, b'{"version": 2, "max_force": "x"}', bytes(range(256)) * 200]

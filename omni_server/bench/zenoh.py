@@ -52,7 +52,7 @@ SUBSCRIBER = textwrap.dedent(
     import os, struct, sys, time, numpy as np, zenoh
     os.sched_setaffinity(0, {int(c) for c in sys.argv[3].split(",")})  # before zenoh makes its threads
     from omni_server.config import ZenohConfig
-    from omni_server.transport.bridge import keys, session_config
+    from omni_server.transport.session import keys, session_config
     zc = ZenohConfig(connect=(sys.argv[1],), listen=())
     got, joints = [], []
     def arrival(into):
@@ -80,7 +80,7 @@ FLOOR = textwrap.dedent(
     import os, struct, sys, time, zenoh
     os.sched_setaffinity(0, {int(c) for c in sys.argv[5].split(",")})  # the edge's CPUs
     from omni_server.config import ZenohConfig
-    from omni_server.transport.bridge import keys, session_config
+    from omni_server.transport.session import keys, session_config
     zc = ZenohConfig(listen=(sys.argv[1],), connect=())
     size, period, seconds = int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
     payload = bytearray(size)

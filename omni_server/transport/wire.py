@@ -32,6 +32,12 @@ POSE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("tick",
                  ("position", "<f8", (3,)), ("orientation", "<f8", (4,)), ("gimbal", "<f8", (3,))])  # fmt: skip
 FORCE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("force", "<f8", (3,)), ("ttl", "<f8")])
 
+#: How long a remote scene's client waits for its answer (s), unless its query says
+#: (``cmd/scene?timeout=S``); omni_server.client waits this long. A load not carried out by then
+#: is dropped (commands.SceneLoads): its client has been told Timeout, and a scene swapped in
+#: under nobody's command would surprise the hand on the device.
+SCENE_WAIT_S = 30.0
+
 #: The largest payload of each command (bytes), refused before anything decodes or parses it:
 #: checking and parsing a 1 MB command held the GIL for 90 ms, longer than the scene thread may
 #: go silent. A force is 40 bytes binary, about 100 as JSON; the largest shipped scene is 5 kB.
