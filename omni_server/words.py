@@ -21,6 +21,7 @@ class Field(NamedTuple):
     count: int
     kind: str  # "f8" or "i8"
     doc: str
+    unit: str = ""  # SI, "" for a count, an index or bits
 
 
 class Words(NamedTuple):
@@ -30,12 +31,12 @@ class Words(NamedTuple):
     i8: np.ndarray
 
 
-def f8(name: str, doc: str, count: int = 1) -> Field:
-    return Field(name, count, "f8", doc)
+def f8(name: str, doc: str, count: int = 1, unit: str = "") -> Field:
+    return Field(name, count, "f8", doc, unit)
 
 
-def i8(name: str, doc: str, count: int = 1) -> Field:
-    return Field(name, count, "i8", doc)
+def i8(name: str, doc: str, count: int = 1, unit: str = "") -> Field:
+    return Field(name, count, "i8", doc, unit)
 
 
 class Layout:
@@ -59,6 +60,11 @@ class Layout:
             raw = np.zeros((*rows, self.size), dtype=np.int64)
             return Words(raw.view(np.float64), raw)
         return np.zeros((*rows, self.size), dtype=np.float64 if self.kinds == {"f8"} else np.int64)
+
+    @property
+    def dtype(self) -> np.dtype:
+        """One row of this layout as a structured dtype, a vector field as a sub-array."""
+        return np.dtype([(f.name, f.kind, (f.count,)) if f.count > 1 else (f.name, f.kind) for f in self.fields])
 
     def view(self, words, kind: str) -> np.ndarray:
         if isinstance(words, Words):

@@ -35,7 +35,7 @@ from ..drivers.dispatch import driver_read, driver_write
 from ..rendering import force as rf
 from ..rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control
 from ..rendering.safety import N_SAFETY_STATE, SP, SS, apply_safety
-from . import record as R
+from .record import T
 from .clock import monotonic_ns, next_deadline, wait_until
 from ..rendering.layout import N_COVER
 from .shared import GM, Geometry, RingArrays, Shared, feedback_publish, ring_publish, scene_view, take_geometry
@@ -105,6 +105,33 @@ def loop_state() -> np.ndarray:
     ls[LS.version] = -1.0
     ls[LS.pose : LS.pose + 7] = np.nan  # not measured, unless the driver says otherwise
     return ls
+
+
+@njit(cache=True, nogil=True)
+def write_record(rec, row, tick, ls, ext, buttons, manip, geometry, flags):
+    """Row ``row`` of ``rec`` (f8/i8 record views) from tick ``tick``'s loop state ``ls``, the
+    remote force ``ext`` (3,) N, the stylus buttons, |det J| (m^3), the cover's source tick and the
+    flags; the timing fields are the caller's."""
+    rec_f8, rec_i8 = rec.f8, rec.i8
+    rout = ls[LS.out : LS.out + rf.N_OUT]
+    rec_i8[row, T.tick] = tick
+    for i in range(3):
+        rec_f8[row, T.q + i], rec_f8[row, T.qdot + i] = ls[LS.q + i], ls[LS.qdot + i]
+        rec_f8[row, T.x + i], rec_f8[row, T.xdot + i] = ls[LS.x + i], ls[LS.xdot + i]
+        rec_f8[row, T.proxy + i] = rout[rf.OUT.proxy + i]
+        rec_f8[row, T.force + i], rec_f8[row, T.tau + i] = ls[LS.safe_force + i], ls[LS.tau + i]
+        rec_f8[row, T.f_ext + i] = ext[i]
+        rec_f8[row, T.normal + i] = rout[rf.OUT.normal + i]
+    rec_f8[row, T.depth] = rout[rf.OUT.depth]
+    rec_i8[row, T.object] = int(rout[rf.OUT.object])
+    rec_i8[row, T.geometry] = geometry
+    rec_i8[row, T.buttons] = buttons
+    rec_f8[row, T.manipulability] = manip
+    for i in range(3):
+        rec_f8[row, T.gimbal + i] = ls[LS.pose + i]
+    for i in range(4):
+        rec_f8[row, T.orientation + i] = ls[LS.pose + 3 + i]
+    rec_i8[row, T.flags] = flags
 
 
 @njit(cache=True, nogil=True)
@@ -190,26 +217,7 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
     kin.torques_into(J, safe_force, tau)
     driver_write(driver, tau, dt)
 
-    # the record
-    rec_f8, rec_i8 = rec.f8, rec.i8
-    rec_i8[row, R.C_TICK] = tick
-    for i in range(3):
-        rec_f8[row, R.C_Q + i], rec_f8[row, R.C_QDOT + i] = q[i], qdot[i]
-        rec_f8[row, R.C_X + i], rec_f8[row, R.C_XDOT + i] = x[i], xdot[i]
-        rec_f8[row, R.C_PROXY + i] = rout[rf.OUT.proxy + i]
-        rec_f8[row, R.C_FORCE + i], rec_f8[row, R.C_TAU + i] = safe_force[i], tau[i]
-        rec_f8[row, R.C_F_EXT + i] = ext[i]
-        rec_f8[row, R.C_NORMAL + i] = rout[rf.OUT.normal + i]
-    rec_f8[row, R.C_DEPTH] = rout[rf.OUT.depth]
-    rec_i8[row, R.C_OBJECT] = int(rout[rf.OUT.object])
-    rec_i8[row, R.C_GEOMETRY] = int(meta.i8[GM.source])
-    rec_i8[row, R.C_BUTTONS] = buttons
-    rec_f8[row, R.C_MANIP] = manip
-    for i in range(3):
-        rec_f8[row, R.C_GIMBAL + i] = pose[i]
-    for i in range(4):
-        rec_f8[row, R.C_ORIENTATION + i] = pose[3 + i]
-    rec_i8[row, R.C_FLAGS] = flags
+    write_record(rec, row, tick, ls, ext, buttons, manip, meta.i8[GM.source], flags)
     return flags
 
 
@@ -295,8 +303,8 @@ def loop_tick(args, lc, work, now):
 
     row = head[0] % ring_f8.shape[0]
     flags = servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, ring, row)
-    ring_i8[row, R.C_T], ring_i8[row, R.C_PERIOD_ERR] = now, late_by
-    ring_i8[row, R.C_COMPUTE] = monotonic_ns(ts) - now
+    ring_i8[row, T.t_ns], ring_i8[row, T.period_error_ns] = now, late_by
+    ring_i8[row, T.compute_ns] = monotonic_ns(ts) - now
     ring_publish(head)
     feedback_publish(feedback, tick, now, ls[LS.x : LS.x + 3], ls[LS.out + rf.OUT.proxy : LS.out + rf.OUT.proxy + 3],
                      meta_i8[GM.slot])  # fmt: skip

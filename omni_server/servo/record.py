@@ -1,7 +1,8 @@
 """The tick record: one row per servo tick, a fixed numpy structured dtype.
 
-Every field is 8 bytes, so the loop writes a record through two flat views of the same memory
-(float64 and int64 columns) and the edge reads it back as this dtype. Units: SI, times in ns.
+A ``words.Layout`` of 8-byte fields, so the loop writes a record through two flat views of the
+same memory (float64 and int64 columns) and the edge reads it back as its dtype. Units: SI, times
+in ns.
 """
 
 from __future__ import annotations
@@ -10,36 +11,61 @@ import sys
 
 import numpy as np
 
-#: (name, kind, count, unit, meaning). ``kind`` is "i8" or "f8"; vectors are (x, y, z) or joints 1-3.
-FIELDS = [
-    ("tick", "i8", 1, "", "tick index since the loop started"),
-    ("t_ns", "i8", 1, "ns", "CLOCK_MONOTONIC at the start of the tick"),
-    ("q", "f8", 3, "rad", "joint angles theta1..theta3 (paper frame, theta3 absolute)"),
-    ("qdot", "f8", 3, "rad/s", "joint velocities (filtered difference of q)"),
-    ("x", "f8", 3, "m", "tip position, forward kinematics (eq. 2)"),
-    ("xdot", "f8", 3, "m/s", "tip velocity J qdot (eq. 14)"),
-    ("proxy", "f8", 3, "m", "surface proxy position"),
-    ("force", "f8", 3, "N", "force sent to the device, after safety"),
-    ("tau", "f8", 3, "N m", "joint torques J^T F (eq. 19)"),
-    ("f_ext", "f8", 3, "N", "a remote client's force added this tick, before safety"),
-    ("normal", "f8", 3, "", "contact normal (zero out of contact)"),
-    ("depth", "f8", 1, "m", "penetration depth (zero out of contact)"),
-    ("object", "i8", 1, "", "index of the touched object, -1 for none"),
-    ("geometry", "i8", 1, "", "tick whose proxy centred the cover in use; -1: the startup proxy, -2: none"),
-    ("buttons", "i8", 1, "", "stylus button bits"),
-    ("manipulability", "f8", 1, "m^3", "abs(det J) (eq. 20)"),
-    ("gimbal", "f8", 3, "rad", "stylus gimbal angles, NaN unless the driver measures them"),
-    ("orientation", "f8", 4, "", "stylus orientation quaternion w, x, y, z; NaN unless measured"),
-    ("flags", "i8", 1, "", "fault/safety bits, see omni_server.faults"),
-    ("period_error_ns", "i8", 1, "ns", "tick start minus its deadline"),
-    ("compute_ns", "i8", 1, "ns", "time from tick start to the end of its computation (0 when re-simulated)"),
-]
+from ..words import Layout, f8, i8
 
-TICK_DTYPE = np.dtype([(name, kind, (n,)) if n > 1 else (name, kind) for name, kind, n, _, _ in FIELDS])
-assert TICK_DTYPE.itemsize % 8 == 0
-WORDS = TICK_DTYPE.itemsize // 8
+#: The tick record's fields; vectors are (x, y, z) or joints 1-3.
+TICK = Layout("T",
+    i8("tick", "tick index since the loop started"),
+    i8("t_ns", "CLOCK_MONOTONIC at the start of the tick", unit="ns"),
+    f8("q", "joint angles theta1..theta3 (paper frame, theta3 absolute)", 3, "rad"),
+    f8("qdot", "joint velocities (filtered difference of q)", 3, "rad/s"),
+    f8("x", "tip position, forward kinematics (eq. 2)", 3, "m"),
+    f8("xdot", "tip velocity J qdot (eq. 14)", 3, "m/s"),
+    f8("proxy", "surface proxy position", 3, "m"),
+    f8("force", "force sent to the device, after safety", 3, "N"),
+    f8("tau", "joint torques J^T F (eq. 19)", 3, "N m"),
+    f8("f_ext", "a remote client's force added this tick, before safety", 3, "N"),
+    f8("normal", "contact normal (zero out of contact)", 3),
+    f8("depth", "penetration depth (zero out of contact)", unit="m"),
+    i8("object", "index of the touched object, -1 for none"),
+    i8("geometry", "tick whose proxy centred the cover in use; -1: the startup proxy, -2: none"),
+    i8("buttons", "stylus button bits"),
+    f8("manipulability", "abs(det J) (eq. 20)", unit="m^3"),
+    f8("gimbal", "stylus gimbal angles, NaN unless the driver measures them", 3, "rad"),
+    f8("orientation", "stylus orientation quaternion w, x, y, z; NaN unless measured", 4),
+    i8("flags", "fault/safety bits, see omni_server.faults"),
+    i8("period_error_ns", "tick start minus its deadline", unit="ns"),
+    i8("compute_ns", "time from tick start to the end of its computation (0 when re-simulated)", unit="ns"),
+)  # fmt: skip
+#: Word offsets of the fields, folded by numba into the loop's writes (``T.q``).
+T = TICK.at
+TICK_DTYPE = TICK.dtype
+WORDS = TICK.size
+assert TICK_DTYPE.itemsize == 8 * WORDS  # every field of 8-byte words
 LE_DTYPE = TICK_DTYPE.newbyteorder("<")
 LITTLE_ENDIAN = sys.byteorder == "little"
+
+
+#: The fields without which rows are no tick record; any other a file lacks reads as ``MISSING``.
+REQUIRED = ("tick", "t_ns", "q", "flags")
+#: What a field a recording does not hold reads as, by kind.
+MISSING = {"f8": np.nan, "i8": -1}
+
+
+def missing_fields(dtype: np.dtype) -> list[str]:
+    """The fields of this version's record that rows of ``dtype`` lack, in record order."""
+    return [f.name for f in TICK.fields if f.name not in dtype.names]
+
+
+def as_record(rows: np.ndarray) -> np.ndarray:
+    """Structured ``rows`` of any version's record as this version's (``TICK_DTYPE``): fields
+    mapped by name, those ``rows`` lack (``missing_fields``) filled with ``MISSING``. Fields this
+    version does not know are left out."""
+    out = np.empty(len(rows), dtype=TICK_DTYPE)
+    lacking = set(missing_fields(rows.dtype))
+    for f in TICK.fields:
+        out[f.name] = MISSING[f.kind] if f.name in lacking else rows[f.name]
+    return out
 
 
 def prefixed(records: np.ndarray, header: bytes) -> list[bytes]:
@@ -51,23 +77,9 @@ def prefixed(records: np.ndarray, header: bytes) -> list[bytes]:
     return [header + raw[i * size : (i + 1) * size] for i in range(len(records))]
 
 
-def _columns() -> dict[str, int]:
-    return {name: TICK_DTYPE.fields[name][1] // 8 for name, *_ in FIELDS}
-
-
-COL = _columns()
-# Column indices the loop writes, as module constants so numba folds them.
-C_TICK, C_T, C_Q, C_QDOT, C_X, C_XDOT = COL["tick"], COL["t_ns"], COL["q"], COL["qdot"], COL["x"], COL["xdot"]
-C_PROXY, C_FORCE, C_TAU, C_F_EXT = COL["proxy"], COL["force"], COL["tau"], COL["f_ext"]
-C_NORMAL, C_DEPTH, C_OBJECT, C_GEOMETRY = COL["normal"], COL["depth"], COL["object"], COL["geometry"]
-C_BUTTONS, C_MANIP, C_FLAGS = COL["buttons"], COL["manipulability"], COL["flags"]
-C_GIMBAL, C_ORIENTATION = COL["gimbal"], COL["orientation"]
-C_PERIOD_ERR, C_COMPUTE = COL["period_error_ns"], COL["compute_ns"]
-
-
 def describe() -> list[dict]:
     """The field table, for schemas embedded in recordings and the wire-format doc."""
     return [
-        {"name": name, "type": kind, "count": n, "unit": unit, "offset": TICK_DTYPE.fields[name][1], "doc": doc}
-        for name, kind, n, unit, doc in FIELDS
+        {"name": f.name, "type": f.kind, "count": f.count, "unit": f.unit, "offset": TICK_DTYPE.fields[f.name][1], "doc": f.doc}
+        for f in TICK.fields
     ]
