@@ -20,6 +20,7 @@ from mcap.stream_reader import get_chunk_data_stream
 from .. import faults
 from ..bounded import excess
 from ..errors import OmniError
+from ..servo.record import missing_fields
 from . import columns, ticks
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -51,6 +52,12 @@ def opened(path: Path) -> BinaryIO:
 
 def read(path: str | Path):
     """(tick records, {topic: message count}, {metadata name: dict}) of a recording."""
+    return read_recording(path)[:3]
+
+
+def read_recording(path: str | Path):
+    """``read``'s three, then the fields of the record that the file does not hold (an older
+    version's; they read as ``servo.record.MISSING``)."""
     path = Path(path)
     with opened(path) as f:
         size = os.fstat(f.fileno()).st_size
@@ -78,6 +85,7 @@ def read(path: str | Path):
                 found = ticks.layout(summary.schemas[tick[0].schema_id].data)
                 batches = _tick_messages(f, reader, summary, tick[0].id, found)
             else:  # a recording from before the tick channel was a ROS 2 message
+                found = columns.DTYPE
                 batches = [columns.decode(message.data) for _, _, message in reader.iter_messages(topics=old)]
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         except ticks.UnknownLayout as e:
@@ -89,7 +97,7 @@ def read(path: str | Path):
         raise RecordingError(path, "holds no ticks")
     records = np.concatenate(batches)
     _check_metadata(path, metadata)
-    return records, counts, metadata
+    return records, counts, metadata, missing_fields(found)
 
 
 def _json_object(text: str) -> None:
@@ -155,8 +163,9 @@ def _tick_messages(f, reader, summary, channel: int, found: np.dtype) -> list[np
 
 
 def describe(path: str | Path) -> dict:
-    """Channels and counts, duration, achieved tick rate, gaps and faults."""
-    records, counts, metadata = read(path)
+    """Channels and counts, duration, achieved tick rate, gaps, faults and the record's fields
+    the file does not hold."""
+    records, counts, metadata, missing = read_recording(path)
     t = records["t_ns"].astype(np.int64)
     duration = (t[-1] - t[0]) * 1e-9
     rate = float(metadata.get("omni_server", {}).get("rate_hz", 0.0)) or None
@@ -174,5 +183,6 @@ def describe(path: str | Path) -> dict:
         "configured_rate_hz": rate,
         "gaps": {"missing_records": [int(records["tick"][i]) + 1 for i in tick_gaps], "late_ticks": int(np.count_nonzero(late))},
         "faults": fault_counts,
+        "missing_fields": missing,
         "metadata": sorted(metadata),
     }

@@ -15,9 +15,8 @@ import reprlib
 
 import numpy as np
 from numba import njit
-from numpy.lib import recfunctions
 
-from ..servo.record import FIELDS, LE_DTYPE, TICK_DTYPE, prefixed
+from ..servo.record import LE_DTYPE, REQUIRED, TICK, TICK_DTYPE, as_record, prefixed
 
 SCHEMA_NAME = "omni_server/msg/Tick"
 SCHEMA_ENCODING = "ros2msg"
@@ -45,9 +44,9 @@ def schema() -> bytes:
     """The message definition written into the file: a line per field, its unit and meaning in a
     comment."""
     lines = ["# One servo tick of omni_server. Units SI, times in ns (CLOCK_MONOTONIC)."]
-    for name, kind, n, unit, doc in FIELDS:
-        array = f"[{n}]" if n > 1 else ""
-        lines.append(f"{ROS_TYPE[kind]}{array} {name}  # {unit + ': ' if unit else ''}{doc}")
+    for f in TICK.fields:
+        array = f"[{f.count}]" if f.count > 1 else ""
+        lines.append(f"{ROS_TYPE[f.kind]}{array} {f.name}  # {f.unit + ': ' if f.unit else ''}{f.doc}")
     return ("\n".join(lines) + "\n").encode()
 
 
@@ -60,7 +59,8 @@ def layout(definition: bytes) -> np.dtype:
     """The body of a tick message after its CDR header, as a file's ``definition`` (its schema's
     text) lays it out: a structured dtype with each field at its CDR offset, aligned to the size of
     its element. A later version's definition reads if it holds every field of this one with the
-    same type, wherever it puts them and whatever it adds of fixed size; else UnknownLayout."""
+    same type, wherever it puts them and whatever it adds of fixed size; an older version's, if it
+    holds the REQUIRED fields (the rest read as MISSING); else UnknownLayout."""
     names, formats, offsets, specs, end = [], [], [], {}, 0
     for line in definition.decode("utf-8", "replace").splitlines():
         line = line.split("#", 1)[0].strip()
@@ -89,12 +89,14 @@ def layout(definition: bytes) -> np.dtype:
         if end > MAX_BODY:
             raise UnknownLayout(f"its messages would be more than {MAX_BODY} bytes")
     found = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": end})
-    for name, kind, n, _, _ in FIELDS:
-        want = ROS_TYPE[kind] + (f"[{n}]" if n > 1 else "")
-        if name not in specs:
-            raise UnknownLayout(f"has no field {name!r} ({want})")
-        if found.fields[name][0] != LE_DTYPE.fields[name][0]:
-            raise UnknownLayout(f"field {name!r} is {reprlib.repr(specs[name])}, where this version reads {want}")
+    for f in TICK.fields:
+        want = ROS_TYPE[f.kind] + (f"[{f.count}]" if f.count > 1 else "")
+        if f.name not in specs:
+            if f.name in REQUIRED:
+                raise UnknownLayout(f"has no field {f.name!r} ({want})")
+            continue  # an older version's: read as MISSING (servo/record.py as_record)
+        if found.fields[f.name][0] != LE_DTYPE.fields[f.name][0]:
+            raise UnknownLayout(f"field {f.name!r} is {reprlib.repr(specs[f.name])}, where this version reads {want}")
     return found
 
 
@@ -123,7 +125,7 @@ def records_of(bodies, found: np.dtype) -> np.ndarray:
     rows = np.frombuffer(bodies, dtype=found)
     if found == LE_DTYPE:  # this version's: a view, on a little-endian machine
         return rows.astype(TICK_DTYPE, copy=False)
-    return recfunctions.require_fields(rows, TICK_DTYPE)  # by name: a later version's may stand anywhere
+    return as_record(rows)  # by name: a later version's may stand anywhere, an older one's lack some
 
 
 def scan_chunk(records: bytes, channel: int, found: np.dtype) -> np.ndarray:
