@@ -130,7 +130,7 @@ class Client:
 
     def set_params(self, max_force: float | None = None, materials: dict | None = None) -> dict:
         """Lower the force limit and/or change materials, e.g. materials={"box": {"stiffness": 300}}."""
-        body = {"version": wire.VERSION}
+        body = {"version": wire.VERSIONS["cmd/params"]}
         if max_force is not None:
             body["max_force"] = max_force
         if materials:

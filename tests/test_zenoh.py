@@ -89,7 +89,7 @@ def test_liveliness_and_info_from_a_server_process():
         with Client(endpoint(port)) as client:
             assert client.wait_alive(60.0)
             info = client.info()
-            assert info["device"]["model"] == "omni" and info["wire_version"] == wire.VERSION
+            assert info["device"]["model"] == "omni" and info["wire_versions"] == wire.VERSIONS
             assert info["scene"]["name"] == "default" and info["keys"]["state"] == "omni/omni0/state"
             assert info["replay"] is False and info["remote_control"] is False and info["driver"]["kind"] == "sim"
             proc.wait(timeout=60)
@@ -165,7 +165,7 @@ def remote_server():
 
 BAD = [
     ("force_feedback", bytes(np.random.default_rng(0).integers(0, 256, 40, dtype=np.uint8)), "not a JSON message"),
-    ("force_feedback", wire.encode_force([0.0, 0.1, 0.0], 0.1).replace(b"OMNF\x02\x00", b"OMNF\x07\x00", 1), "unsupported wire version 7"),
+    ("force_feedback", wire.encode_force([0.0, 0.1, 0.0], 0.1).replace(b"OMNF\x02\x00", b"OMNF\x07\x00", 1), "unsupported force_feedback version 7"),
     ("force_feedback", b'{"version": 2, "force": [NaN, 0, 0], "ttl": 0.1}', "NaN is not a number"),
     ("force_feedback", wire.encode_force([1e9, 0.0, 0.0], 0.1), "exceeds the device limit"),
     ("force_feedback", wire.encode_force([0.1, 0.0, 0.0], 100.0), "ttl must be in"),
@@ -174,7 +174,7 @@ BAD = [
     ("cmd/scene", b"[[object]\nname=", "TOML"),
     ("cmd/params", b'{"version": 2, "max_force": 9.0}', "max_force"),
     ("cmd/params", b'{"version": 2, "materials": {"nope": {"stiffness": 1}}}', "no object 'nope'"),
-    ("cmd/params", b'{"version": 3}', "unsupported wire version 3"),
+    ("cmd/params", b'{"version": 3}', "unsupported cmd/params version 3"),
 ]
 
 
@@ -221,6 +221,20 @@ def test_the_wire_format_doc_matches_the_layouts():
         assert f"| {8 + field['offset']} | " in doc and f" | {field['name']} | " in doc and field["doc"].split(" (")[0] in doc
     example = bytes.fromhex("4f4d4e4602000000" + "00" * 8 + "000000000000e03f" + "000000000000d0bf" + "9a9999999999c93f")
     assert wire.encode_force([0.0, 0.5, -0.25], 0.2) == example
+
+
+def test_a_new_state_version_breaks_no_client_of_the_other_messages(monkeypatch):
+    # One VERSION served every message: a field added to the record would have refused every
+    # unchanged force and params client too.
+    force_v2, params_v2 = wire.encode_force([0.0, 0.1, 0.0], 0.1), b'{"version": 2, "max_force": 1.0}'
+    state_v2 = wire.state_payloads(np.zeros(1, TICK_DTYPE), wire.state_header())[0]
+    monkeypatch.setitem(wire.VERSIONS, "state", 3)
+    force, ttl = wire.decode_force(force_v2, 3.3, 1.0)
+    assert force.tolist() == [0.0, 0.1, 0.0] and ttl == 0.1
+    assert wire.decode_json(params_v2, "cmd/params")["max_force"] == 1.0
+    with pytest.raises(wire.WireError, match="unsupported state version 2 \\(this side speaks 3\\)"):
+        wire.decode_state(state_v2)
+    assert wire.decode_state(wire.state_payloads(np.zeros(1, TICK_DTYPE), wire.state_header())[0])[0]["tick"] == 0
 
 
 def test_echo_prints_decoded_states_from_a_live_server():

@@ -157,7 +157,7 @@ class ZenohBridge:
     # -- info and commands (on zenoh's threads) ------------------------------------------------
 
     def info(self) -> dict:
-        return {"wire_version": wire.VERSION} | commands.info(self.server, self.key, bool(self.flags))
+        return {"wire_versions": wire.VERSIONS} | commands.info(self.server, self.key, bool(self.flags))
 
     def _on_info(self, query) -> None:
         query.reply(self.key["info"], wire.to_json(self.info()))
@@ -251,7 +251,7 @@ class ZenohBridge:
         return wait_s
 
     def _params(self, payload) -> dict:
-        body = wire.decode_json(self._payload(payload, "cmd/params"))
+        body = wire.decode_json(self._payload(payload, "cmd/params"), "cmd/params")
         wire.check_fields(body, {"version", "max_force", "materials"})
         max_force = wire.number(body["max_force"], "max_force") if "max_force" in body else None
         materials = body.get("materials", {})

@@ -15,7 +15,10 @@ from ..bounded import excess
 from ..config import clipped, shown
 from ..servo.record import LE_DTYPE, prefixed
 
-VERSION = 2  # 2: the state record gained f_ext, geometry, gimbal and orientation
+#: Each message's own format version, by topic: a change to one message moves its version only,
+#: so a client of the others goes on. state 2: the record gained f_ext, geometry, gimbal and
+#: orientation (every message went to 2 with it, when one version served all).
+VERSIONS = {"state": 2, "joint_states": 2, "pose": 2, "force_feedback": 2, "cmd/params": 2}
 HEADER = struct.Struct("<4sHH")
 FLAG_REPLAY = 1  # the message comes from a recording being replayed, not a live device
 FLAG_ORIENTATION = 2  # pose: the quaternion and gimbal angles are measured
@@ -24,6 +27,8 @@ MAGIC_STATE = b"OMNS"
 MAGIC_JOINTS = b"OMNJ"
 MAGIC_POSE = b"OMNP"
 MAGIC_FORCE = b"OMNF"
+#: The topic of each binary message, by its magic.
+TOPIC_OF = {MAGIC_STATE: "state", MAGIC_JOINTS: "joint_states", MAGIC_POSE: "pose", MAGIC_FORCE: "force_feedback"}
 
 STATE = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("record", LE_DTYPE)])
 JOINTS = np.dtype([("magic", "S4"), ("version", "<u2"), ("flags", "<u2"), ("tick", "<i8"), ("t_ns", "<i8"),
@@ -54,15 +59,15 @@ def header_ok(payload: bytes, magic: bytes, dtype: np.dtype) -> np.void:
     msg = np.frombuffer(payload, dtype=dtype, count=1)[0]
     if msg["magic"] != magic:
         raise WireError(f"expected magic {magic!r}, got {bytes(msg['magic'])!r}")
-    if msg["version"] != VERSION:
-        raise WireError(f"unsupported wire version {int(msg['version'])} (this server speaks {VERSION})")
+    if msg["version"] != (version := VERSIONS[TOPIC_OF[magic]]):
+        raise WireError(f"unsupported {TOPIC_OF[magic]} version {int(msg['version'])} (this side speaks {version})")
     return msg
 
 
 def batch(records: np.ndarray, dtype: np.dtype, magic: bytes, flags: int) -> np.ndarray:
     """An array of ``dtype`` messages with their headers filled, one per record."""
     out = np.zeros(len(records), dtype=dtype)
-    out["magic"], out["version"], out["flags"] = magic, VERSION, flags
+    out["magic"], out["version"], out["flags"] = magic, VERSIONS[TOPIC_OF[magic]], flags
     return out
 
 
@@ -109,7 +114,7 @@ def decode_state(payload: bytes) -> tuple[np.void, int]:
 
 def encode_force(force, ttl: float) -> bytes:
     msg = np.zeros(1, dtype=FORCE)
-    msg["magic"], msg["version"], msg["force"], msg["ttl"] = MAGIC_FORCE, VERSION, force, ttl
+    msg["magic"], msg["version"], msg["force"], msg["ttl"] = MAGIC_FORCE, VERSIONS["force_feedback"], force, ttl
     return msg.tobytes()
 
 
@@ -121,7 +126,7 @@ def decode_force(payload: bytes, max_force: float, max_ttl: float) -> tuple[np.n
             raise WireError(f"a force command has no flags, got {int(msg['flags']):#x}")
         force, ttl = np.array(msg["force"], dtype=float), float(msg["ttl"])
     else:
-        body = decode_json(payload)
+        body = decode_json(payload, "force_feedback")
         check_fields(body, {"version", "force", "ttl"}, {"force"})
         force, ttl = np.array(vector(body["force"], "force"), dtype=float), number(body.get("ttl", max_ttl), "ttl")
     if not np.all(np.isfinite(force)):
@@ -136,8 +141,8 @@ def decode_force(payload: bytes, max_force: float, max_ttl: float) -> tuple[np.n
 # --- JSON ------------------------------------------------------------------------------------
 
 
-def decode_json(payload: bytes) -> dict:
-    """A JSON object with a matching "version"."""
+def decode_json(payload: bytes, topic: str) -> dict:
+    """A JSON object of command ``topic``, its "version" (if given) that command's."""
     try:
         text = bytes(payload).decode("utf-8")
     except UnicodeDecodeError as e:
@@ -150,8 +155,8 @@ def decode_json(payload: bytes) -> dict:
         raise WireError(f"not a JSON message: {e}") from None
     if not isinstance(body, dict):
         raise WireError("expected a JSON object")
-    if body.get("version", VERSION) != VERSION:
-        raise WireError(f"unsupported wire version {shown(body.get('version'))} (this server speaks {VERSION})")
+    if body.get("version", version := VERSIONS[topic]) != version:
+        raise WireError(f"unsupported {topic} version {shown(body.get('version'))} (this server speaks {version})")
     return body
 
 
