@@ -72,6 +72,7 @@ class LiveRun:
 CLIENT = textwrap.dedent(
     """
     import json, sys, time, zenoh
+    import numpy as np
     from omni_server.client import Client
 
     def answer(reply):
@@ -122,6 +123,9 @@ ATTACK = """
     oversized = {"cmd/params": b" " * 1_000_000 + b'{"version": 2}',
                  "cmd/scene": b" " * 1_000_000 + wall.encode(),
                  "force_feedback": b" " * 1_000_000 + b'{"version": 2, "force": [0, 0, 0], "ttl": 0.1}'}
+    for record, _ in c.states(timeout=60.0):  # the press is on before the attack begins
+        if np.linalg.norm(record["force"]) > 0.9:
+            break
     t0 = time.monotonic_ns()
     for _ in range(6):
         for name, payload in oversized.items():

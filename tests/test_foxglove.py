@@ -4,6 +4,7 @@
 import json
 import pickle
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -79,7 +80,7 @@ def stamp(header) -> int:
 
 def test_a_live_view_shows_the_run_to_viewers_in_other_processes_and_a_stuck_one_holds_none_back(tmp_path):
     port = free_port()
-    proc, view = serving("run", "--duration", "9", "--set", f'zenoh.listen=["{endpoint(port)}"]', "--set", "control.allow_remote=true")
+    proc, view = serving("run", "--duration", "120", "--set", f'zenoh.listen=["{endpoint(port)}"]', "--set", "control.allow_remote=true")
     try:
         stuck = viewer(view, 60, tmp_path / "stuck.pkl", "stuck")  # subscribes to everything, then never reads
         assert stuck.stdout.readline().strip() == "stuck"
@@ -87,7 +88,9 @@ def test_a_live_view_shows_the_run_to_viewers_in_other_processes_and_a_stuck_one
         seeing = viewer(view, 60, tmp_path / "seen.pkl")
         time.sleep(3.0)
         with Client(endpoint(port)) as client:
-            client.load_scene(REMOTE_WALL.format(k=400.0))
+            client.load_scene(REMOTE_WALL.format(k=400.0))  # however long a busy machine takes
+        time.sleep(1.5)  # the wall reaches the viewer
+        proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=120)
         assert seeing.wait(30) == 0, seeing.stderr.read()
     finally:

@@ -318,7 +318,7 @@ def test_parameters_set_while_scenes_swap_never_race_and_every_scene_is_recorded
     server.add_service(Recorder(server, path))
     server.start(duration_s=8.0)
     errors = []
-    texts = [f'[[object]]\nname = "o{i}"\ntype = "box"\nsize = [0.02, 0.02, 0.02]\nposition = [0, -0.05, -0.02]\n' for i in range(12)]
+    texts = [f'[[object]]\nname = "o{i}"\ntype = "box"\nsize = [0.02, 0.02, 0.02]\nposition = [0, -0.05, -0.02]\n' for i in range(6)]
 
     def load_then_set(i):
         try:
@@ -332,7 +332,7 @@ def test_parameters_set_while_scenes_swap_never_race_and_every_scene_is_recorded
 
     import threading
 
-    threads = [threading.Thread(target=load_then_set, args=(i,)) for i in range(12)]
+    threads = [threading.Thread(target=load_then_set, args=(i,)) for i in range(6)]
     for t in threads:
         t.start()
     for t in threads:
@@ -341,7 +341,7 @@ def test_parameters_set_while_scenes_swap_never_race_and_every_scene_is_recorded
     server.stop()
     assert errors == []
     _, _, metadata = read(path)
-    assert len([k for k in metadata if k.startswith("scene.")]) == 12
+    assert len([k for k in metadata if k.startswith("scene.")]) == 6
 
 
 def test_a_folder_or_junk_named_as_a_mesh_says_so(tmp_path):

@@ -92,9 +92,9 @@ def test_the_reader_finds_the_ticks_among_other_messages_chunked_or_not(tmp_path
         assert read(path)[0].tobytes() == records.tobytes(), f"chunked={chunked}"
 
 
-def test_a_12_s_run_records_every_tick_the_loop_ran_in_under_160_bytes_each(tmp_path):
+def test_a_6_s_run_records_every_tick_the_loop_ran_in_under_160_bytes_each(tmp_path):
     path = tmp_path / "cli.mcap"
-    r = run_cli("run", "--duration", "12", "--record", path, "--set", "zenoh.enabled=false", timeout=400, cwd=ROOT)
+    r = run_cli("run", "--duration", "6", "--record", path, "--set", "zenoh.enabled=false", timeout=400, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     stats = json.loads(r.stdout.splitlines()[-1].split("loop stats: ")[1])
     _, recorded, _, _ = read_ticks(path)

@@ -32,7 +32,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-from scipy import signal
 
 from .. import faults
 from .. import kinematics as kin
@@ -100,6 +99,8 @@ def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _filtfilt(x: np.ndarray, rate_hz: float, cutoff, btype: str = "lowpass") -> np.ndarray:
     """Zero-phase 4th-order Butterworth along axis 0 (the response applied twice, no lag)."""
+    from scipy import signal  # here: its import takes a second, and a bad file is told at once
+
     sos = signal.butter(4, cutoff, btype=btype, fs=rate_hz, output="sos")
     return signal.sosfiltfilt(sos, x, axis=0, padlen=min(len(x) - 1, int(PAD_S * rate_hz)))
 
