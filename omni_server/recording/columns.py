@@ -30,13 +30,10 @@ DTYPE = np.dtype([(name, kind, (n,)) if n > 1 else (name, kind) for name, kind, 
 def decode(data: bytes) -> np.ndarray:
     """One batch as this version's records (``servo.record.as_record``)."""
     (count,) = COUNT.unpack_from(data, 0)
-    offset, columns = COUNT.size, {}
+    rows, offset = np.empty(count, dtype=DTYPE), COUNT.size
     for name, kind, n in FIELDS:
-        columns[name] = np.frombuffer(data, dtype=np.dtype(kind).newbyteorder("<"), count=count * n, offset=offset).reshape((count, n) if n > 1 else count)
+        rows[name] = np.frombuffer(data, dtype=np.dtype(kind).newbyteorder("<"), count=count * n, offset=offset).reshape(rows[name].shape)
         offset += count * n * 8
     if offset != len(data):
         raise ValueError(f"tick batch of {count} records should be {offset} bytes, is {len(data)}")
-    rows = np.empty(count, dtype=DTYPE)
-    for name, values in columns.items():
-        rows[name] = values
     return as_record(rows)
