@@ -84,7 +84,8 @@ class SceneLoads:
         """Queue a load whose client waits ``wait_s`` s; ``answer(result, error)`` is called once,
         from the loads' thread or from ``close``, and must not raise."""
         with self._cond:
-            if self._closed is None and len(self._waiting) >= MAX_WAITING:
+            # Counted with the one in progress: the thread may not yet have taken the first.
+            if self._closed is None and len(self._waiting) + (self._current is not None) > MAX_WAITING:
                 raise OmniError(f"scene not loaded: busy, {MAX_WAITING} loads already wait behind the one in progress; try again later")
             load = _Load(text, source, wait_s, time.monotonic() + wait_s - ANSWER_S, answer)
             self._check(load)

@@ -14,6 +14,7 @@ x86 and ARM keep a thread's stores ordered only up to the compiler; ``fence()`` 
 
 from __future__ import annotations
 
+import mmap
 from typing import NamedTuple
 
 import numpy as np
@@ -63,7 +64,9 @@ class Ring:
 
     def __init__(self, capacity: int = 1 << 16):
         self.capacity = capacity
-        self._raw = np.zeros(capacity * WORDS, dtype=np.int64)
+        # A mapping of its own: pages from the heap may be resident already, or may not.
+        self._map = mmap.mmap(-1, capacity * WORDS * 8)
+        self._raw = np.frombuffer(self._map, dtype=np.int64)
         self.i8 = self._raw.reshape(capacity, WORDS)
         self.f8 = self._raw.view(np.float64).reshape(capacity, WORDS)
         self.records = self._raw.view(TICK_DTYPE)
