@@ -178,19 +178,25 @@ def tick_into(q, F, p, x, J, tau):
 
 @njit(cache=True, nogil=True)
 def _forward_batch(Q, p, X):
+    """Eq. 2 over a batch: Q (N, 3) rad -> X (N, 3) m, in place."""
     for i in range(Q.shape[0]):
         X[i, 0], X[i, 1], X[i, 2] = _fk(Q[i, 0], Q[i, 1], Q[i, 2], p)
 
 
 @njit(cache=True, nogil=True)
 def _jacobian_batch(Q, p, J):
+    """Eq. 15 over a batch: Q (N, 3) rad -> J (N, 3, 3) m/rad, in place."""
     for i in range(Q.shape[0]):
         jacobian_into(Q[i], p, J[i])
 
 
 @njit(cache=True, nogil=True)
 def _forward_jacobian_batch(Q, p, X, J):
-    # One pass shares the trigonometry between eq. 2 and eq. 15.
+    """Eqs. 2 and 15 over a batch: Q (N, 3) rad -> X (N, 3) m and J (N, 3, 3) m/rad, in place.
+
+    One pass shares the trigonometry between the two; the three libm tangents of ``_sincos`` are
+    four fifths of its time, the stores the rest. X is bit for bit ``_fk``'s.
+    """
     L1, L2, L3, L4 = p[AP.l1], p[AP.l2], p[AP.l3], p[AP.l1] + p[AP.a]
     for i in range(Q.shape[0]):
         s1, c1 = _sincos(Q[i, 0])

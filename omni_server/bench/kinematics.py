@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from numba import njit
 
@@ -9,6 +11,8 @@ from .. import kinematics as kin
 from . import median_s, per_call_ns
 
 BATCH = 1_000_000
+#: Rounds of the batch comparison; each times one numba and one numpy call, back to back.
+ROUNDS = 9
 
 
 def numpy_forward_jacobian(Q: np.ndarray, arm: kin.Arm) -> tuple[np.ndarray, np.ndarray]:
@@ -40,6 +44,28 @@ def _jitted_caller(Q, F, p, x, J, tau):
     return acc
 
 
+def _timed(fn) -> tuple[float, float]:
+    """(wall s, this thread's CPU s) of one ``fn()``. The CPU clock leaves out the time the
+    kernel sat descheduled behind other work on this 2-core machine; the wall clock does not."""
+    w0, c0 = time.perf_counter(), time.thread_time()
+    fn()
+    return time.perf_counter() - w0, time.thread_time() - c0
+
+
+def side_by_side(numba_fn, numpy_fn, rounds: int = ROUNDS) -> np.ndarray:
+    """(rounds, 4) s: numba wall, numba CPU, numpy wall, numpy CPU, the two timed in the same
+    round (order alternating) so that both see the same load; a burst of other work then moves
+    one round's pair, not a whole side of the comparison."""
+    numba_fn(), numpy_fn()  # compiled, pages touched
+    out = np.empty((rounds, 4))
+    for r in range(rounds):
+        if r % 2:
+            out[r, 2:], out[r, :2] = _timed(numpy_fn), _timed(numba_fn)
+        else:
+            out[r, :2], out[r, 2:] = _timed(numba_fn), _timed(numpy_fn)
+    return out
+
+
 def run(config, args) -> dict:
     arm = config.device.arm
     p = arm.params
@@ -57,8 +83,10 @@ def run(config, args) -> dict:
 
     Q = rng.uniform(-1.5, 1.5, (BATCH, 3))
     X, JB = np.empty((BATCH, 3)), np.empty((BATCH, 3, 3))
-    t_numba = median_s(lambda: kin._forward_jacobian_batch(Q, p, X, JB), repeats=15)
-    t_numpy = median_s(lambda: numpy_forward_jacobian(Q, arm), repeats=5)
+    t = side_by_side(lambda: kin._forward_jacobian_batch(Q, p, X, JB), lambda: numpy_forward_jacobian(Q, arm))
+    wall_numba, cpu_numba, wall_numpy, cpu_numpy = BATCH / np.median(t, axis=0) / 1e6  # M configs/s
+    # The ratio of each round's own pair, then the median: the pair saw the same load.
+    ratio_wall, ratio_cpu = np.median(t[:, 2] / t[:, 0]), np.median(t[:, 3] / t[:, 1])
     return {
         "per_tick": {
             "what": "forward + jacobian + joint_torques on preallocated arrays, one call",
@@ -70,10 +98,21 @@ def run(config, args) -> dict:
             "targets": {"from_python_ns_max": 2000, "inside_jitted_ns_max": 300},
         },
         "batch": {
-            "what": f"forward + jacobian over {BATCH:,} configurations, one core",
-            "numba_configs_per_s": BATCH / t_numba,
-            "numpy_configs_per_s": BATCH / t_numpy,
-            "numba_over_numpy": t_numpy / t_numba,
+            "what": f"forward + jacobian over {BATCH:,} configurations, one core, medians of {ROUNDS} rounds "
+            "timing numba and numpy back to back",
+            "side_by_side": f"numba {wall_numba:.1f} M configs/s, numpy {wall_numpy:.2f} M configs/s, {ratio_wall:.2f}x "
+            f"(the median of the rounds' ratios); CPU time: {cpu_numba:.1f}, {cpu_numpy:.2f}, {ratio_cpu:.2f}x",
+            "numba_configs_per_s": wall_numba * 1e6,
+            "numpy_configs_per_s": wall_numpy * 1e6,
+            "numba_over_numpy": float(ratio_wall),
+            "cpu_time": {
+                "numba_configs_per_s": cpu_numba * 1e6,
+                "numpy_configs_per_s": cpu_numpy * 1e6,
+                "numba_over_numpy": float(ratio_cpu),
+            },
+            # Below ~0.9 the machine was busy: the wall figures then measure the load as much as the kernel.
+            "numba_cpu_share": float(np.median(t[:, 1] / t[:, 0])),
             "target_configs_per_s_min": 25e6,
+            "target_numba_over_numpy_min": 3.4,
         },
     }
