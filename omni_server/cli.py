@@ -8,22 +8,21 @@ usage, and each ``OmniError`` subclass its own (see ``errors.py``). Every error 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
 import signal
-import stat
 import sys
 import time
 import warnings
 from pathlib import Path
 from typing import Callable
 
-from . import __version__, drivers
+from . import __version__, drivers, sinks
+from .outputs import output_file, writing
 from .config import Config, load_config
 from .drivers.settings import OPERATORS, SCRIPTS
-from .errors import ConfigError, OmniError, OmniWarning, SceneError, UsageError, describe
+from .errors import ConfigError, OmniError, OmniWarning, SceneError, UsageError
 
 #: The longest a run, an echo or a soak may be told to last (s): 116 days, and far from where a
 #: tick count or a deadline in ns overflows.
@@ -86,35 +85,12 @@ MAX_SPEED = 1e6
 ALIVE_WAIT_S = 5.0
 
 
-def _output_file(argument: str, path) -> Path:
-    """``path`` as a file to write: refused if it is a folder, a FIFO (opening one to write blocks
-    until somebody reads it) or a socket. A character device (/dev/null, /dev/full) writes as a
-    file does; a path that cannot be looked up is left for the writer to say why."""
-    path = Path(path)
-    try:
-        mode = path.stat().st_mode
-    except OSError:
-        return path
-    if not (stat.S_ISREG(mode) or stat.S_ISCHR(mode)):
-        raise UsageError(argument, path, "is a folder, FIFO or socket, not a file to write")
-    return path
-
-
-@contextlib.contextmanager
-def _writing(argument: str, path):
-    """An OSError while writing the output ``path`` (given as ``argument``) as one line."""
-    try:
-        yield
-    except OSError as e:
-        raise UsageError(argument, path, f"cannot be written: {e.strerror or describe(e)}") from None
-
-
 def _cmd_workspace(config: Config, args) -> int:
     from .analysis import workspace
 
     if args.out and Path(args.out).suffix.lower() != ".png":  # checked before the sampling, which takes a while
         raise UsageError("--out", args.out, "must name a .png file")
-    out = args.out and _output_file("--out", args.out)
+    out = args.out and output_file("--out", args.out)
     arm = config.device.arm
     summary = workspace.summarize(arm, n=args.grid)
     lo, hi = summary.bbox_min, summary.bbox_max
@@ -126,7 +102,7 @@ def _cmd_workspace(config: Config, args) -> int:
         f"{100 * summary.near_singular_volume_fraction:.2f} % of Cartesian volume"
     )
     if out:
-        with _writing("--out", out):
+        with writing("--out", out):
             written = workspace.plot(arm, summary, out)
         print(f"wrote {written}")
     if args.json:
@@ -201,30 +177,67 @@ def run_in_foreground(server, duration_s: float | None = None, out: Callable[[st
 EXIT_RECORDING_STOPPED = 10
 
 
+class _Sinks:
+    """The sinks of a ``run`` or a ``replay``, from the table (``sinks.SINKS``): the one place
+    both choose, make and hand over theirs, and collect what they report."""
+
+    def __init__(self, config: Config, args):
+        self.config = config
+        # Before anything starts: what a sink's arguments refuse (a --record path) stops the command first.
+        self.chosen = [(name, entry, entry.arguments(config, args)) for name, entry in sinks.chosen(config, args)]
+        self.made: list[tuple[str, sinks.Entry, object]] = []
+
+    def attach(self, host, to) -> None:
+        """Make each sink for ``host`` (the ``Server`` or the ``Playback``) and hand it to ``to``:
+        ``to.attach(sink, interval_s)`` if it is fed batches, ``to.add_service(sink)`` if it reads
+        the ring itself. In the table's order: ``to`` starts them in it."""
+        for name, entry, arguments in self.chosen:
+            sink = entry.load()(host, **arguments)
+            if entry.announce is not None:
+                print(entry.announce(sink, self.config), flush=True)
+            if entry.attach == sinks.SERVICE:
+                to.add_service(sink)
+            else:
+                to.attach(sink, interval_s=entry.interval(self.config) if entry.interval is not None else None)
+            self.made.append((name, entry, sink))
+
+    def report(self) -> dict:
+        """What the sinks report once the command is over, each under its name."""
+        return {name: entry.report(sink) for name, entry, sink in self.made if entry.report is not None}
+
+
+class _Played:
+    """What a replay hands its sinks to, in place of a server's attachments: each is called with
+    every batch as the recording plays. The playback paces the batches, so a sink's interval,
+    a run's, does not apply."""
+
+    def __init__(self):
+        self.sinks: list = []
+
+    def attach(self, sink, interval_s: float | None = None) -> None:
+        self.sinks.append(sink)
+
+    def start(self) -> None:
+        for sink in self.sinks:
+            sink.start()
+
+    def __call__(self, batch) -> None:
+        for sink in self.sinks:
+            sink(batch)
+
+    def close(self) -> None:
+        for sink in self.sinks:
+            sink.close()
+
+
 def _cmd_run(config: Config, args) -> int:
     from .server import Server
 
-    record = None
-    if args.record is not None:  # checked before anything starts
-        default = Path(config.recording.directory) / time.strftime("omni-%Y%m%d-%H%M%S.mcap")
-        record = _output_file("--record", args.record or default)
+    chosen = _Sinks(config, args)
     server = Server(config, config_dir=Path(args.config).resolve().parent if args.config else None)
-    if config.zenoh.enabled:
-        from .transport.bridge import open_bridge
-
-        server.attach(open_bridge(server, config.zenoh))
-    if config.foxglove.enabled:
-        server.attach(_view(server, config), interval_s=1.0 / config.foxglove.display_hz)
-    recorder = None
-    if record is not None:
-        from .recording.writer import Recorder
-
-        recorder = Recorder(server, record)
-        server.add_service(recorder)
+    chosen.attach(server, to=server)
     summary = run_in_foreground(server, duration_s=args.duration, launched=args.launched)
-    if recorder is not None:
-        size = recorder.path.stat().st_size if recorder.path.is_file() else 0
-        summary["recording"] = {"path": str(recorder.path), "ticks": recorder.ticks, "bytes": size}
+    summary.update(chosen.report())
     print("loop stats: " + json.dumps(summary))
     # After the statistics: the run has ended, with the force ramped to zero.
     error = server.failed or server.driver.take_error()
@@ -256,15 +269,6 @@ def _foxglove_overrides(address: str) -> list[str]:
             raise ConfigError("--foxglove", "foxglove.port", f"expected [HOST:]PORT, got {address!r}")
         out.append(f"foxglove.port={port}")
     return out
-
-
-def _view(host, config: Config):
-    """The live Foxglove view of ``host``, said on stdout with its address (the port may be 0: any free one)."""
-    from .transport.foxglove import FoxgloveView
-
-    view = FoxgloveView(host, config.foxglove)
-    print(f"foxglove view on ws://{config.foxglove.host}:{view.port}", flush=True)
-    return view
 
 
 def _client(config: Config, args):
@@ -377,8 +381,8 @@ def _cmd_recover(config: Config, args) -> int:
     from .recording.recover import recover
 
     path = Path(args.file)
-    out = _output_file("--out", args.out or path.with_name(path.stem + ".recovered.mcap"))
-    with _writing("--out", out):
+    out = output_file("--out", args.out or path.with_name(path.stem + ".recovered.mcap"))
+    with writing("--out", out):
         result = recover(path, out)
     print(json.dumps(result))
     return 0
@@ -387,7 +391,7 @@ def _cmd_recover(config: Config, args) -> int:
 def _cmd_analyze(config: Config, args) -> int:
     from .analysis.recording import analyze
 
-    with _writing("--out", args.out):
+    with writing("--out", args.out):
         summary = analyze(args.file, Path(args.out))
     print(json.dumps(summary, indent=2))
     return 0
@@ -396,38 +400,29 @@ def _cmd_analyze(config: Config, args) -> int:
 def _cmd_replay(config: Config, args) -> int:
     if args.resimulate:
         return _resimulate(args)
-    import signal
-
     from .recording.playback import Playback
-    from .transport.bridge import open_bridge
 
+    chosen = _Sinks(config, args)
     speed = 1.0 if args.speed is None else args.speed
     playback = Playback(args.file, config.zenoh, speed=speed, t_from=args.t_from, t_to=args.t_to)
-    sinks = [open_bridge(playback, config.zenoh, replay=True)] if config.zenoh.enabled or not config.foxglove.enabled else []
-    if config.foxglove.enabled:
-        sinks.append(_view(playback, config))
+    played = _Played()
+    chosen.attach(playback, to=played)
     stop: list[int] = []
     previous = {s: signal.signal(s, lambda signum, frame: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     passes = 0
-    for sink in sinks:
-        sink.start()
-
-    def publish(batch):
-        for sink in sinks:
-            sink(batch)
-
+    played.start()
     try:
         while not stop:
-            playback.play(publish, lambda: bool(stop))
+            playback.play(played, lambda: bool(stop))
             passes += 1
             if not args.loop:
                 break
     finally:
-        for sink in sinks:
-            sink.close()
+        played.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
-    print(json.dumps({"file": args.file, "published": playback.published, "passes": passes, "speed": playback.speed}))
+    result = {"file": args.file, "published": playback.published, "passes": passes, "speed": playback.speed}
+    print(json.dumps(result | chosen.report()))
     return 0
 
 
@@ -437,7 +432,7 @@ def _resimulate(args) -> int:
     from .recording.resim import Resimulation, compare
     from .recording.writer import write_records
 
-    record = args.record and _output_file("--record", args.record)
+    record = args.record and output_file("--record", args.record)
     resim = Resimulation(args.file, scene_path=args.scene, overrides=args.overrides)
     for warning in resim.warnings:
         print(f"omni-server: warning: {warning}", file=sys.stderr)

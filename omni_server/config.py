@@ -213,7 +213,11 @@ class FoxgloveConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """The whole configuration; one attribute per TOML table."""
+    """The whole configuration; one attribute per TOML table.
+
+    A sink's section is the attribute of its name in ``sinks.SINKS`` (``zenoh``, ``recording``,
+    ``foxglove``), of that entry's settings class; a test keeps the two in step.
+    """
 
     device: DeviceConfig = field(default_factory=DeviceConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
