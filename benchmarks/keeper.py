@@ -9,12 +9,12 @@ alternated twice in one run. The server's own keeper is turned off so the compar
 from omni_server.bench import servo as B
 from omni_server.config import load_config
 from omni_server.scene import load_scene
-from omni_server.server import REPO, Server
+from omni_server.server import REPO
 from omni_server.servo import scheduling
 
 config = load_config(None, ["servo.keep_cpu_busy=false"])
 scene = load_scene(REPO / "scenes" / "dense_mesh.toml", config.device)
-cpu = Server.pinned_cpu(config)
+cpu = scheduling.servo_cpu(config.servo)
 
 
 def line(r) -> str:

@@ -3,7 +3,7 @@ checked here, with the scene schema's own rules, then carried out by the server.
 command raises an ``OmniError`` that names the field and the reason; the run loses nothing.
 
 The force command is checked on the wire (``transport/wire.py decode_force``) and carried out by
-``Server.apply_force``: it is two words of the loop's control array. Remote scene loads wait
+``ServerCommands.apply_force``: it is two words of the loop's control array. Remote scene loads wait
 their turn in ``SceneLoads``.
 """
 
@@ -15,13 +15,18 @@ import threading
 import time
 from typing import Callable
 
+import numpy as np
+
 from . import __version__
 from .config import clipped, shown
+from .device import DeviceInfo
 from .errors import ConfigError, OmniError, SceneError
 from .rendering.layout import MAT
 from .rendering.safety import SP
 from .scene import load_scene_apart
 from .scene.schema import MATERIAL, read_material
+from .servo.clock import python_monotonic_ns
+from .servo.loop import CT
 
 
 def checked_scene(server, text: str, source: str, scene_dir, going=lambda: None):
@@ -133,17 +138,63 @@ class SceneLoads:
                 self._current = None
 
 
+class ServerCommands:
+    """The commands of a live server, from any thread (the zenoh bridge's, the CLI's): a remote
+    force, a scene load, new parameters, and a note for the logs. A mixin of ``server.Server``,
+    whose words, scene thread and limits they change."""
+
+    def note(self, kind: str, level: str, text: str, data: dict | None = None) -> None:
+        """Something for the logs of the recording and the live view (``level``: info, warning or error)."""
+        self.notes.post(kind, level, text, data)
+
+    def apply_force(self, force, ttl: float) -> None:
+        """Add ``force`` (3,) N to the rendered force for ``ttl`` s; the safety kernel still clamps."""
+        ctl = self.control
+        ctl.i8[CT.ext_expiry_ns] = 0.0  # never a moment with the new force and the old expiry
+        ctl.f8[CT.ext_force : CT.ext_force + 3] = force
+        ctl.i8[CT.ext_expiry_ns] = python_monotonic_ns() + ttl * 1e9
+        self.note("force", "info", f"remote force {np.round(force, 3).tolist()} N for {ttl:g} s")
+
+    def load_scene_text(self, text: str, source: str = "<remote scene>", check=lambda: None):
+        """Check a scene given as TOML text (``checked_scene``) and swap it in at the next
+        refresh, unless ``check()`` raises while it loads or once it is loaded (its client gave up
+        meanwhile, or the server stops: ``SceneLoads``); returns it."""
+        scene = checked_scene(self, text, source, self.scene_dir, check)
+        with self._commands:  # a set_params meanwhile sees one scene with its own materials
+            check()
+            self.feed.swap(scene)
+            self.scene = scene
+            self.note("scene", "info", f"scene {scene.name!r} loaded from {source}", {"scene": scene})
+        return scene
+
+    def set_params(self, max_force: float | None = None, materials: dict | None = None) -> dict:
+        """Lower the force limit (never above the limits in force) and change materials by object
+        name, each checked as a scene's material is, within the limits in force."""
+        with self._commands:
+            scene, own = self.scene, self.params.device.reports_limits
+            rows = changed_materials(self.feed.materials_of(scene), scene, materials or {}, self.limits, own)
+            max_force = checked_max_force(max_force, self.limits, own)
+            if max_force is not None:
+                self.safety[SP.max_force] = max_force
+            self.feed.set_materials(rows, scene)
+            result = {"max_force": float(self.safety[SP.max_force]),
+                      "materials": {o.name: rows[i].tolist() for i, o in enumerate(scene.objects)}}  # fmt: skip
+            changed = f", materials of {', '.join(sorted(materials))}" if materials else ""
+            self.note("params", "info", f"parameters set: max_force {result['max_force']:g} N{changed}", result)
+            return result
+
+
 def _params_error(field: str | None, reason: str) -> ConfigError:
     return ConfigError("params", field or "", reason)
 
 
-def changed_materials(rows, scene, materials: dict, limits: dict, own_limits: bool):
+def changed_materials(rows, scene, materials: dict, limits: DeviceInfo, own_limits: bool):
     """``rows`` (n_objects, N_MATERIAL), a copy of the scene's material rows, with ``materials``
     (object name -> {field: value}) applied, each object's material checked as a scene's is
     (scene/schema.py MATERIAL) against the stiffness and damping ``limits`` in force."""
     names = {o.name: i for i, o in enumerate(scene.objects)}
     whose = "the lower of the configuration's and the device's own limit" if own_limits else "the configuration's limit"
-    bounds = {key: limits[key] for key in ("max_stiffness", "max_damping")}
+    bounds = {"max_stiffness": limits.max_stiffness, "max_damping": limits.max_damping}
     for name, change in materials.items():
         if name not in names:
             raise ConfigError("params", f"materials.{clipped(name)}", f"no object {shown(name)} in scene {scene.name!r}")
@@ -156,13 +207,13 @@ def changed_materials(rows, scene, materials: dict, limits: dict, own_limits: bo
     return rows
 
 
-def checked_max_force(max_force, limits: dict, own_limits: bool) -> float | None:
+def checked_max_force(max_force, limits: DeviceInfo, own_limits: bool) -> float | None:
     """A new force limit (N): above zero and never above the limit in force."""
     if max_force is None:
         return None
     whose = " (the lower of the configuration's and the device's own limit)" if own_limits else ""
-    if isinstance(max_force, bool) or not isinstance(max_force, (int, float)) or not 0 < max_force <= limits["max_force"]:
-        raise ConfigError("params", "max_force", f"must be in (0, {limits['max_force']:g}] N{whose}, got {shown(max_force)}")
+    if isinstance(max_force, bool) or not isinstance(max_force, (int, float)) or not 0 < max_force <= limits.max_force:
+        raise ConfigError("params", "max_force", f"must be in (0, {limits.max_force:g}] N{whose}, got {shown(max_force)}")
     return float(max_force)
 
 
@@ -172,7 +223,7 @@ def info(host, keys: dict, replay: bool) -> dict:
     return {
         "software": f"omni_server {__version__}",
         "replay": replay,
-        "device": {"model": device.model, "label": device.device_model.label, **host.limits,
+        "device": {"model": device.model, "label": device.device_model.label, **dataclasses.asdict(host.limits),
                    "max_force": float(host.safety[SP.max_force])},  # as lowered by set_params
         "driver": host.driver_description(),
         "rate_hz": 1e9 / host.period_ns,

@@ -105,7 +105,7 @@ def test_thirty_mm_into_the_dense_mesh_pushes_out_through_the_entry_face(rock):
     state, out, outs = rf.new_state(path[0]), np.empty(rf.N_OUT), []
     near = np.zeros(1, dtype=np.int64)
     for tip in path:
-        rf.render(tip, np.zeros(3), rock.mesh, near, 1, 0.003, rock.materials, rock.effects_array, 0, state, out)
+        rf.render(tip, np.zeros(3), rf.World(rock.mesh, rock.materials, rock.effects_array, 0), near, 1, 0.003, state, out)
         outs.append(out.copy())
     outs = np.array(outs)
     deep = path[:, 1] < top - 0.002

@@ -128,7 +128,7 @@ def test_the_lower_of_the_devices_and_the_configs_limits_holds(libhd, stub):
         server.load_scene_text(REMOTE_WALL.format(k=600.0), "<stiffer wall>")
 
     records, _, server = run(libhd, 3.0, "device.thermal_time_s=0.2", during=later)
-    assert server.driver.limits == {"max_force": 1.2, "max_continuous_force": 0.3, "max_stiffness": 400.0, "max_damping": 2.0}
+    assert server.driver.device_info().limits() == {"max_force": 1.2, "max_continuous_force": 0.3, "max_stiffness": 400.0, "max_damping": 2.0}
     assert server.safety[SP.max_force] == 1.2 and server.safety[SP.max_continuous] == 0.3
     assert server.scene.materials[0, MAT.stiffness] == 600.0 and server.feed.materials[0, MAT.stiffness] == 400.0
     assert server.control.f8[CT.max_damping] == 2.0

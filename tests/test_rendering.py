@@ -47,8 +47,8 @@ class World:
 
     def tick(self, tip, vel=(0.0, 0.0, 0.0)):
         out = np.empty(rf.N_OUT)
-        rf.render(np.asarray(tip, float), np.asarray(vel, float), self.mesh, self.near, len(self.near), self.max_slide,
-                  self.materials, self.effects, self.n_effects, self.state, out)  # fmt: skip
+        world = rf.World(self.mesh, self.materials, self.effects, self.n_effects)
+        rf.render(np.asarray(tip, float), np.asarray(vel, float), world, self.near, len(self.near), self.max_slide, self.state, out)
         return out
 
 
@@ -326,8 +326,9 @@ def test_objects_near_a_cover_that_holds_the_reach_give_the_tick_of_the_whole_sc
     state_all, state_near = rf.new_state(proxy), rf.new_state(proxy)
     out_all, out_near = np.empty(rf.N_OUT), np.empty(rf.N_OUT)
     for _ in range(ticks + 1):
-        rf.render(goal, np.zeros(3), w.mesh, w.near, len(w.near), max_slide, w.materials, w.effects, 0, state_all, out_all)
-        rf.render(goal, np.zeros(3), w.mesh, near, len(near), max_slide, w.materials, w.effects, 0, state_near, out_near)
+        world = rf.World(w.mesh, w.materials, w.effects, 0)
+        rf.render(goal, np.zeros(3), world, w.near, len(w.near), max_slide, state_all, out_all)
+        rf.render(goal, np.zeros(3), world, near, len(near), max_slide, state_near, out_near)
         np.testing.assert_array_equal(out_all, out_near)
         np.testing.assert_array_equal(state_all, state_near)
         if not rf.covered(state_all[rf.ST.proxy : rf.ST.proxy + 3], goal, max_slide, cover):

@@ -48,7 +48,7 @@ def running(server):
 def test_the_servo_thread_runs_the_chosen_policy_where_it_is_permitted():
     server = running(Server(load_config(None, ["zenoh.enabled=false"])))
     try:
-        tid, c = server.servo_tid, server.config.servo
+        tid, c = server.servo.tid, server.config.servo
         assert c.sched_fifo and c.lock_memory  # the defaults
         if fifo_permitted():
             assert os.sched_getscheduler(tid) == os.SCHED_FIFO
@@ -97,7 +97,7 @@ def test_no_thread_but_the_servos_runs_on_the_servos_cpu():
         seen = 0
         for tid in scheduling.threads():
             allowed = os.sched_getaffinity(tid)
-            if tid == server.servo_tid:
+            if tid == server.servo.tid:
                 assert allowed == {cpu}
             else:
                 assert cpu not in allowed, (tid, scheduling.status(tid)["name"], allowed)
@@ -137,10 +137,10 @@ def keeper_policy(pid: int) -> tuple[int, int]:
 def test_the_keeper_idles_on_the_servos_cpu_and_dies_with_the_server(fifo):
     server = running(Server(load_config(None, ["zenoh.enabled=false", f"servo.sched_fifo={fifo}"])))
     try:
-        keeper = server.keeper.pid
+        keeper = server.placement.keeper.pid
         assert os.sched_getaffinity(keeper) == {server.servo_cpu}
-        assert server.realtime == (fifo == "true" and fifo_permitted())
-        if server.realtime:  # so the kernel does not see an idle CPU there to put others' woken threads on
+        assert server.servo.realtime == (fifo == "true" and fifo_permitted())
+        if server.servo.realtime:  # so the kernel does not see an idle CPU there to put others' woken threads on
             assert keeper_policy(keeper) == (os.SCHED_OTHER, 19)
         else:  # which the SCHED_OTHER servo preempts at once
             assert keeper_policy(keeper)[0] == os.SCHED_IDLE
@@ -179,7 +179,7 @@ def test_a_caller_confined_to_one_cpu_still_gets_a_pinned_servo():
         server = running(Server(load_config(None, ["zenoh.enabled=false"])))
         try:
             assert server.servo_cpu == max(scheduling.PROCESS_CPUS)
-            assert os.sched_getaffinity(server.servo_tid) == {server.servo_cpu}
+            assert os.sched_getaffinity(server.servo.tid) == {server.servo_cpu}
         finally:
             server.stop()
         assert os.sched_getaffinity(0) == {min(everything)}
@@ -196,7 +196,7 @@ def test_a_real_time_loop_without_a_cpu_of_its_own_spins_briefly_and_a_busy_loop
         assert pinned.control.i8[CT.spin_ns] == 600_000  # servo.spin_us
     busy = running(Server(load_config(None, ["zenoh.enabled=false", "servo.mode=\"busy\""])))
     try:
-        assert os.sched_getscheduler(busy.servo_tid) == os.SCHED_OTHER
+        assert os.sched_getscheduler(busy.servo.tid) == os.SCHED_OTHER
         assert busy.control.i8[CT.spin_ns] >= busy.period_ns
     finally:
         busy.stop()
@@ -226,5 +226,5 @@ def test_a_device_that_will_not_open_leaves_no_keeper_and_the_caller_where_it_wa
     server.driver.open = refuse
     with pytest.raises(DriverError):
         server.start(duration_s=1.0)
-    assert server.keeper is None and os.sched_getaffinity(0) == cpus and scheduling.SERVO_CPU == []
+    assert server.placement.keeper is None and os.sched_getaffinity(0) == cpus and scheduling.SERVO_CPU == []
     assert int(open("/proc/self/status").read().split("VmLck:")[1].split()[0]) == 0  # unlocked again

@@ -37,7 +37,7 @@ def _time_kernel(path, mesh, near, max_slide, materials, effects, state, out, du
     vel = np.zeros(3)
     for i in range(path.shape[0]):
         t0 = monotonic_ns(ts)
-        rf.render(path[i], vel, mesh, near, near.shape[0], max_slide, materials, effects, 0, state, out)
+        rf.render(path[i], vel, rf.World(mesh, materials, effects, 0), near, near.shape[0], max_slide, state, out)
         durations[i] = monotonic_ns(ts) - t0
 
 

@@ -49,7 +49,7 @@ def bare_loop(period_ns, ticks, spin_ns, errors):
 def _bare_block(config: Config, period: int, ticks: int, spin: int) -> np.ndarray:
     """The bare loop on a thread placed and scheduled as the servo's would be, with the keeper."""
     errors = np.empty(ticks, dtype=np.int64)
-    cpu = Server.pinned_cpu(config)
+    cpu = scheduling.servo_cpu(config.servo)
 
     c, placed, go, realtime = config.servo, threading.Event(), threading.Event(), []
 
@@ -136,7 +136,7 @@ STARTUP_S = 1.0
 def compare(config: Config, scene, rate_hz: float, blocks: int, block_s: float) -> dict:
     cfg = replace(config, servo=replace(config.servo, rate_hz=rate_hz))
     period = int(round(1e9 / rate_hz))
-    spin = spin_ns(cfg.servo, period, Server.pinned_cpu(cfg) is not None)  # the servo's own
+    spin = spin_ns(cfg.servo, period, scheduling.servo_cpu(cfg.servo) is not None)  # the servo's own
     runner = _Blocks(cfg, scene, block_s + STARTUP_S)
     servo_err, bare_err, compute50, compute99, refresh, dropped, switches, startup = [], [], [], [], [], 0, [], 0
     for _ in range(blocks):

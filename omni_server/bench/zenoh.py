@@ -105,7 +105,7 @@ SWAP_WINDOW_S = 2.0
 def client_cpus(config: Config, roaming: bool) -> str:
     """The CPUs a subscriber or the floor's publisher may run on, as its argument: all of them
     (``roaming``), or all but the servo's."""
-    cpus = set(scheduling.PROCESS_CPUS) - (set() if roaming else {Server.pinned_cpu(config)})
+    cpus = set(scheduling.PROCESS_CPUS) - (set() if roaming else {scheduling.servo_cpu(config.servo)})
     return ",".join(map(str, sorted(cpus)))
 
 

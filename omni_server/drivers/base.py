@@ -14,9 +14,12 @@ force in that tick and flags ``faults.DRIVER_ERROR``).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..device import DeviceInfo
 
 KIND_SIM = 1
 KIND_REPLAY = 2
@@ -49,12 +52,16 @@ class Driver:
         self.state = np.zeros(1)
         self.params = np.zeros(1)
         self.table = np.zeros((1, 1))
-        #: The device's own limits once open (max_force N, max_stiffness N/m, max_damping N s/m).
-        self.limits: dict[str, float] = {}
 
     @property
     def io(self) -> DriverIO:
         return DriverIO(self.kind, self.state, self.params, self.table)
+
+    def device_info(self) -> DeviceInfo:
+        """What the device is and can do: its own limits are known once it is open."""
+        from ..device import DeviceInfo  # here: the drivers' table loads no numba (config imports it)
+
+        return DeviceInfo()
 
     def initial_q(self) -> np.ndarray:
         """Joint angles (rad) expected at the first tick, to start the proxy at the tip."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
 import os
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from llvmlite import ir
 from numba import carray, cfunc, njit, types
 from numba.extending import intrinsic
 
+from ..device import DeviceInfo
 from ..errors import DriverError
 from . import openhaptics_kernels as K
 from .base import KIND_OPENHAPTICS, Driver
@@ -302,8 +304,8 @@ class OpenHapticsDriver(Driver):
         self.state = np.zeros(K.N_STATE)
         self.params = np.concatenate([[position_tolerance], arm.params])
         self.table = np.zeros((1, 1))
-        self.limits: dict[str, float] = {}
-        self.info: dict[str, str] = {}
+        self._device = DeviceInfo(orientation_sensed=True, buttons=2)  # both models; their limits come at open
+        self.identity: dict[str, str] = {}
         self._keep: list = []  # what the C side points at must outlive the scheduler
 
     @classmethod
@@ -330,11 +332,11 @@ class OpenHapticsDriver(Driver):
             why = "needs an update" if calibration == HD_CALIBRATION_NEEDS_UPDATE else "needs manual input"
             raise DriverError("HD_CALIBRATION", f"the device is not calibrated ({why}): no forces will be rendered",
                               "put the stylus in the inkwell, then start again")  # fmt: skip
-        self.limits = {"max_force": float(hd.get(HD_NOMINAL_MAX_FORCE)[0]),
-                       "max_continuous_force": float(hd.get(HD_NOMINAL_MAX_CONTINUOUS_FORCE)[0]),
-                       "max_stiffness": 1e3 * float(hd.get(HD_NOMINAL_MAX_STIFFNESS)[0]),  # N/mm -> N/m
-                       "max_damping": 1e3 * float(hd.get(HD_NOMINAL_MAX_DAMPING)[0])}  # fmt: skip
-        self.info = {"model": (hd.hdGetString(HD_DEVICE_MODEL_TYPE) or b"").decode(errors="replace"),
+        self._device = dataclasses.replace(self._device, max_force=float(hd.get(HD_NOMINAL_MAX_FORCE)[0]),
+                                           max_continuous_force=float(hd.get(HD_NOMINAL_MAX_CONTINUOUS_FORCE)[0]),
+                                           max_stiffness=1e3 * float(hd.get(HD_NOMINAL_MAX_STIFFNESS)[0]),  # N/mm -> N/m
+                                           max_damping=1e3 * float(hd.get(HD_NOMINAL_MAX_DAMPING)[0]))  # fmt: skip
+        self.identity = {"model": (hd.hdGetString(HD_DEVICE_MODEL_TYPE) or b"").decode(errors="replace"),
                      "serial": (hd.hdGetString(HD_DEVICE_SERIAL_NUMBER) or b"").decode(errors="replace")}  # fmt: skip
         self.state[K.S.q : K.S.q + 3] = hd.get(HD_CURRENT_JOINT_ANGLES, 3)
         hd.check("reading the device's limits")
@@ -384,4 +386,8 @@ class OpenHapticsDriver(Driver):
         return DriverError(name, f"at tick {tick} (internal code {internal}); the force went to zero in that tick", hint)
 
     def describe(self) -> dict:
-        return {"kind": self.name, "library": self.hd.path, "device_name": self.device_name, **self.info, "limits": self.limits}
+        return {"kind": self.name, "library": self.hd.path, "device_name": self.device_name, **self.identity,
+                "limits": self._device.limits()}  # fmt: skip
+
+    def device_info(self) -> DeviceInfo:
+        return self._device

@@ -21,6 +21,7 @@ import numpy as np
 from numba import njit
 
 from .. import kinematics as kin
+from ..device import DeviceInfo
 from ..words import Layout, f8
 from . import scripts
 from .base import KIND_SIM, READ_ERROR, READ_OK, READ_STALE, Driver
@@ -172,12 +173,17 @@ class SimDriver(Driver):
 
     @classmethod
     def from_config(cls, config, scene) -> "SimDriver":
+        d, arm = config.driver.sim, config.device.arm
+        hand = {"hand_stiffness": d.hand_stiffness, "hand_damping": d.hand_damping}
         table, start = scripts.build(config, scene)
-        d = config.driver.sim
-        return cls(config.device.arm, table, kin.inverse(start, config.device.arm), hand_stiffness=d.hand_stiffness, hand_damping=d.hand_damping)
+        return cls(arm, table, kin.inverse(start, arm), **hand)
 
     def initial_q(self) -> np.ndarray:
         return self.state[S.q : S.q + 3].copy()
+
+    def device_info(self) -> DeviceInfo:
+        # A simulated Omni: its two buttons scripted, no gimbal, no limits beyond the configuration's.
+        return DeviceInfo(buttons=2)
 
     def describe(self) -> dict:
         return {"kind": self.name, "hand_stiffness": self.params[P.hand_k], "mass": self.params[P.mass]}

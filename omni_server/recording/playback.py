@@ -16,9 +16,9 @@ import numpy as np
 from ..config import ZenohConfig
 from ..errors import ComponentError
 from ..notes import Notes
-from ..servo.params import hold_to_limits, limits_in_force, servo_arrays
+from ..servo.params import assemble
 from .reader import RecordingError, read
-from .resim import recorded_config, recorded_driver, recorded_scene
+from .resim import recorded_config, recorded_device, recorded_driver, recorded_scene
 
 #: Records are handed to the publisher this often (s), like the live edge.
 STEP = 0.002
@@ -41,9 +41,8 @@ class Playback:
         self.scene = recorded_scene(metadata, self.path, self.config)
         self.period_ns = int(round(1e9 / self.config.servo.rate_hz))
         self.recorded_driver = recorded_driver(metadata)
-        self.limits = limits_in_force(self.config, self.recorded_driver.get("limits", {}))
-        control, self.safety = servo_arrays(self.config)
-        hold_to_limits(self.limits, control, self.safety)
+        params = assemble(self.config, recorded_device(metadata))
+        self.limits, self.safety = params.limits, params.safety
         t = (records["t_ns"] - records["t_ns"][0]) * 1e-9
         keep = (t >= (t_from if t_from is not None else -np.inf)) & (t <= (t_to if t_to is not None else np.inf))
         if not keep.any():

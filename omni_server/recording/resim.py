@@ -22,12 +22,13 @@ from numba import njit
 
 from .. import faults
 from ..config import Config, ConfigWarning, config_from_table
+from ..device import DeviceInfo
 from ..drivers.base import READ_ERROR
 from ..errors import SceneError
 from ..drivers.replay import ReplayDriver
-from ..rendering.layout import COVER, N_EFFECT, limit_materials
+from ..rendering.layout import COVER, N_EFFECT
 from ..scene import load_scene, load_scene_text
-from ..servo.params import hold_to_limits, limits_in_force, material_limits, servo_arrays
+from ..servo.params import assemble
 from ..servo import loop as L
 from ..servo import record as R
 from ..servo.shared import GEOMETRY_META, GM, RingArrays, SceneView, every_object
@@ -47,14 +48,12 @@ class Recorded(NamedTuple):
 
 
 @njit(cache=True, nogil=True)
-def resimulate(driver, arm, control, safety, ls, recorded, scene, out, begin, end):
-    """Run ticks begin..end-1 of a recording into rows of ``out`` (f8 and i8 views of the records).
-
-    ``recorded`` is the ticks' environment (Recorded); ``scene`` a SceneView whose ``near`` is
-    every object of the scene, in a cover without bound. The other arguments are servo_tick's.
-    """
+def resimulate(servo, recorded, scene, out, begin, end):
+    """Run ticks begin..end-1 of a recording through ``servo`` (loop.Servo) into rows of ``out``
+    (f8 and i8 views of the records). ``recorded`` is the ticks' environment (Recorded); ``scene``
+    a SceneView whose ``near`` is every object of the scene, in a cover without bound."""
     for tick in range(begin, end):
-        L.servo_tick(driver, arm, control, safety, ls, scene, tick, recorded.env[tick], recorded.ext[tick], out, tick)
+        L.servo_tick(servo, scene, tick, recorded.env[tick], recorded.ext[tick], out, tick)
 
 
 def recorded_config(metadata: dict, source: str, overrides=()) -> Config:
@@ -89,6 +88,11 @@ def recorded_driver(metadata: dict) -> dict:
         return {}
 
 
+def recorded_device(metadata: dict) -> DeviceInfo:
+    """The limits the recorded device reported of itself (none: the configuration's alone)."""
+    return DeviceInfo.from_limits(recorded_driver(metadata).get("limits", {}))
+
+
 def start_tip(metadata: dict, source: str) -> np.ndarray:
     try:
         return np.array([float.fromhex(v) for v in metadata["omni_server"]["start_tip"].split()])
@@ -115,11 +119,9 @@ class Resimulation:
         # the one flag a driver's read adds itself.
         self.driver = ReplayDriver(rec["q"], rec["buttons"], status, rec["flags"] & faults.MODEL_MISMATCH,
                                    np.concatenate([rec["gimbal"], rec["orientation"]], axis=1))  # fmt: skip
-        self.control, self.safety = servo_arrays(self.config)
         # The live server held the configuration to the device's own limits; so does this.
-        device_limits = recorded_driver(self.metadata).get("limits", {})
-        hold_to_limits(limits_in_force(self.config, device_limits), self.control, self.safety)
-        self.materials = limit_materials(self.scene.materials, *material_limits(device_limits))
+        self.params = assemble(self.config, recorded_device(self.metadata))
+        self.materials = self.params.materials(self.scene)
         self.env = (rec["flags"] & L.ENVIRONMENT).astype(np.int64)
         self.ext = np.ascontiguousarray(rec["f_ext"])
         self.start_center = start_tip(self.metadata, self.path)
@@ -148,7 +150,7 @@ class Resimulation:
         every = every_object(n_objects)
         view = SceneView(meta, scene.mesh, every, every, self.materials, effects)
         recorded = Recorded(self.env, self.ext)
-        ls = L.loop_state()
+        servo = L.Servo(d.io, c.device.arm.params, self.params.control, self.params.safety, L.loop_state())
         chunk = CHUNK if speed is None else 100
         t_rec = (self.recorded["t_ns"] - self.recorded["t_ns"][0]) * 1e-9 if n else np.zeros(0)
         start = time.perf_counter()
@@ -156,8 +158,7 @@ class Resimulation:
             end = min(n, begin + chunk)
             if speed is not None and n:
                 time.sleep(max(0.0, t_rec[begin] / speed - (time.perf_counter() - start)))
-            resimulate(d.io, c.device.arm.params, self.control, self.safety, ls, recorded, view,
-                       RingArrays(out_f8, raw, np.zeros(1, dtype=np.int64)), begin, end)  # fmt: skip
+            resimulate(servo, recorded, view, RingArrays(out_f8, raw, np.zeros(1, dtype=np.int64)), begin, end)
             if progress is not None:
                 progress(end, n)
         # The clock's fields come from the recording: they describe when, not what; so does the

@@ -13,12 +13,14 @@ result.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from .. import faults
 from ..words import Layout, f8
-from .bvh import first_crossing, nearest_on_object
+from .bvh import Mesh, first_crossing, nearest_on_object
 from .geometry import axpy, dot, norm, scale, sub, vec
 from .layout import (COVER, EF, EFFECT_MAGNET, EFFECT_SPRING, EFFECT_VISCOUS, MAT)
 from .proxy import MAX_CONSTRAINTS, solve_proxy
@@ -92,10 +94,23 @@ def covered(proxy, goal, max_slide, cover) -> bool:
     return norm(sub(p, c)) + reach <= cover[COVER.radius]
 
 
+class World(NamedTuple):
+    """What the tip is rendered against: the scene's ``mesh`` (bvh.Mesh), its ``materials``
+    (n_objects, N_MATERIAL) and ``effects`` (>= n_effects, N_EFFECT), of which ``n_effects`` count."""
+
+    mesh: Mesh
+    materials: np.ndarray
+    effects: np.ndarray
+    n_effects: int
+
+
 @njit(cache=True, nogil=True)
-def render(goal_arr, vel_arr, mesh, objects, n_objects, max_slide, materials, effects, n_effects, state, out):
-    """One tick. goal_arr: tip position (3,) m; vel_arr: tip velocity (3,) m/s; max_slide: the
-    farthest (m) the proxy may slide along surfaces this tick (proxy.solve_proxy)."""
+def render(goal_arr, vel_arr, world, objects, n_objects, max_slide, state, out):
+    """One tick. goal_arr: tip position (3,) m; vel_arr: tip velocity (3,) m/s; ``world`` a World,
+    of whose objects ``objects[:n_objects]`` may be touched; max_slide: the farthest (m) the proxy
+    may slide along surfaces this tick (proxy.solve_proxy); ``state`` (N_STATE,) and ``out``
+    (N_OUT,) as ST and OUT say."""
+    mesh, materials, effects, n_effects = world
     goal, vel = vec(goal_arr), vec(vel_arr)
     prev = (state[ST.proxy], state[ST.proxy + 1], state[ST.proxy + 2])
     out[:] = 0.0

@@ -29,7 +29,7 @@ from numba import njit
 
 from .. import faults
 from .. import kinematics as kin
-from ..words import Layout, f8, i8
+from ..words import Layout, Words, f8, i8
 from ..drivers.base import READ_OK, DriverIO
 from ..drivers.dispatch import driver_read, driver_write
 from ..rendering import force as rf
@@ -38,7 +38,7 @@ from ..rendering.safety import N_SAFETY_STATE, SP, SS, apply_safety
 from .record import T
 from .clock import monotonic_ns, next_deadline, wait_until
 from ..rendering.layout import N_COVER
-from .shared import GM, Geometry, RingArrays, Shared, feedback_publish, ring_publish, scene_view, take_geometry
+from .shared import GM, Geometry, RingArrays, feedback_publish, ring_publish, scene_view, take_geometry
 
 #: The loop's control words: written by the shell (commands) down to ``vel_alpha``, by the loop
 #: (status) from ``running`` on.
@@ -134,14 +134,26 @@ def write_record(rec, row, tick, ls, ext, buttons, manip, geometry, flags):
     rec_i8[row, T.flags] = flags
 
 
+class Servo(NamedTuple):
+    """What a tick works on: the driver's arrays, the arm's parameters (kinematics ARM_PARAMS),
+    the control words (CONTROL), the safety parameters (safety.PARAMS) and the loop's state
+    (LOOP_STATE)."""
+
+    driver: DriverIO
+    arm: np.ndarray
+    control: Words
+    safety: np.ndarray
+    ls: np.ndarray
+
+
 @njit(cache=True, nogil=True)
-def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row):
-    """Steps 1-6 of tick ``tick`` and its record in row ``row`` of ``rec`` (a RingArrays or any
-    pair of f8/i8 record views), all but the timing fields: ``driver`` a DriverIO, ``arm`` the
-    arm's parameters, ``control`` and ``ls`` (CONTROL, LOOP_STATE), ``safety`` (safety.PARAMS),
-    ``scene`` a SceneView. Time enters only through ``env`` (ENVIRONMENT bits: stale geometry,
-    watchdogs, shutdown) and ``ext`` (3,) N, the remote force in effect, so the same inputs give
-    the same tick, bit for bit, live or re-simulated. Returns the tick's flags."""
+def servo_tick(servo, scene, tick, env, ext, rec, row):
+    """Steps 1-6 of tick ``tick`` of ``servo`` (a Servo) and its record in row ``row`` of ``rec``
+    (a RingArrays or any pair of f8/i8 record views), all but the timing fields; ``scene`` a
+    SceneView. Time enters only through ``env`` (ENVIRONMENT bits: stale geometry, watchdogs,
+    shutdown) and ``ext`` (3,) N, the remote force in effect, so the same inputs give the same
+    tick, bit for bit, live or re-simulated. Returns the tick's flags."""
+    driver, arm, control, safety, ls = servo
     q, q_last, qdot = ls[LS.q : LS.q + 3], ls[LS.q_last : LS.q_last + 3], ls[LS.qdot : LS.qdot + 3]
     x, xdot, J = ls[LS.x : LS.x + 3], ls[LS.xdot : LS.xdot + 3], ls[LS.j : LS.j + 9].reshape((3, 3))
     tau, force, safe_force = ls[LS.tau : LS.tau + 3], ls[LS.force : LS.force + 3], ls[LS.safe_force : LS.safe_force + 3]
@@ -196,7 +208,7 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
     if not rf.covered(rstate[rf.ST.proxy : rf.ST.proxy + 3], x, max_slide, meta.f8[GM.cover : GM.cover + N_COVER]):
         objects, n_objects = every, meta.i8[GM.n_objects]
         flags |= faults.ALL_OBJECTS
-    rf.render(x, xdot, mesh, objects, n_objects, max_slide, materials, effects, meta.i8[GM.n_effects], rstate, rout)
+    rf.render(x, xdot, rf.World(mesh, materials, effects, meta.i8[GM.n_effects]), objects, n_objects, max_slide, rstate, rout)
     flags |= int(rout[rf.OUT.flags])
 
     # 4. safety: remote force, passivity, then the safety kernel
@@ -222,15 +234,13 @@ def servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, rec, row
 
 
 class LoopArgs(NamedTuple):
-    """Everything the loop takes: the driver's arrays, the arm's parameters (kinematics
-    ARM_PARAMS), the words it shares with the shell, the geometry, the ring and its own state."""
+    """Everything the loop takes: what its ticks work on (a Servo), the ``feedback`` words for
+    the scene thread (shared.FEEDBACK), the geometry and the ring."""
 
-    driver: DriverIO
-    arm: np.ndarray
-    shared: Shared
+    servo: Servo
+    feedback: Words
     geometry: Geometry
     ring: RingArrays
-    ls: np.ndarray
 
 
 class Scratch(NamedTuple):
@@ -271,8 +281,8 @@ def loop_tick(args, lc, work, now):
     (LOOP_COUNTERS; the clock's owner sets the next one): the watchdogs, the freshest geometry
     words and the mesh they name, ``servo_tick``, the record into the ring, the feedback.
     Returns True once the loop is done (shutdown ramped out)."""
-    driver, arm, shared, geometry, ring, ls = args  # once each, as in servo_tick
-    control, safety, feedback = shared
+    servo, feedback, geometry, ring = args  # once each, as in servo_tick
+    control, ls = servo.control, servo.ls
     c_f8, c_i8 = control
     ring_f8, ring_i8, head = ring
     ext, ts = work.ext, work.ts
@@ -302,7 +312,7 @@ def loop_tick(args, lc, work, now):
         ext[i] = c_f8[CT.ext_force + i] if live else 0.0
 
     row = head[0] % ring_f8.shape[0]
-    flags = servo_tick(driver, arm, control, safety, ls, scene, tick, env, ext, ring, row)
+    flags = servo_tick(servo, scene, tick, env, ext, ring, row)
     ring_i8[row, T.t_ns], ring_i8[row, T.period_error_ns] = now, late_by
     ring_i8[row, T.compute_ns] = monotonic_ns(ts) - now
     ring_publish(head)
@@ -325,7 +335,7 @@ def run_loop(args):
 
     Returns the number of ticks run. Never raises: every failure becomes a flag in the record.
     """
-    control, s = args.shared.control, scratch()
+    control, s = args.servo.control, scratch()
     lc = np.zeros(N_LOOP_COUNTERS, dtype=np.int64)
     loop_start(control, lc, monotonic_ns(s.ts))
     while True:

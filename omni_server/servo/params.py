@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import Config
+from ..device import DeviceInfo
+from ..rendering.layout import limit_materials
 from ..rendering.safety import SP, safety_params
 from . import loop as L
 
@@ -47,22 +49,35 @@ def servo_arrays(config: Config, pinned: bool = True) -> tuple[np.ndarray, np.nd
                               d.thermal_time_s)  # fmt: skip
 
 
-#: The limits a device reports of itself (driver.limits) and the configuration's device table holds.
-LIMITS = ("max_force", "max_continuous_force", "max_stiffness", "max_damping")
+class ServoParams:
+    """A loop's parameters for one device: its control words (servo/loop.py CONTROL) and safety
+    parameters (rendering/safety.py PARAMS), held to ``limits``, the limits in force."""
+
+    def __init__(self, config: Config, device: DeviceInfo, pinned: bool):
+        self.control, self.safety = servo_arrays(config, pinned)
+        self.configured = DeviceInfo.configured(config.device)
+        self.hold_to(device)
+
+    def hold_to(self, device: DeviceInfo) -> None:
+        """Use the lower of ``device``'s own limits and the configuration's from now on."""
+        self.device = device
+        self.limits = device.within(self.configured)
+        self.safety[SP.max_force], self.safety[SP.max_continuous] = self.limits.max_force, self.limits.max_continuous_force
+        self.control.f8[L.CT.max_damping] = self.limits.max_damping
+
+    @property
+    def material_limits(self) -> tuple[float, float]:
+        """The stiffness (N/m) and damping (N s/m) every scene is held to: the device's own. The
+        configuration's are checked when a scene loads, where ``allow_unsafe_stiffness`` may lift them."""
+        return self.device.max_stiffness, self.device.max_damping
+
+    def materials(self, scene) -> np.ndarray:
+        """``scene``'s material rows held to the device's limits."""
+        return limit_materials(scene.materials, *self.material_limits)
 
 
-def limits_in_force(config: Config, device_limits: dict) -> dict[str, float]:
-    """The lower of the configuration's limits and the device's own (driver.limits), SI units."""
-    return {key: min(getattr(config.device, key), device_limits.get(key, np.inf)) for key in LIMITS}
-
-
-def material_limits(device_limits: dict) -> tuple[float, float]:
-    """The stiffness (N/m) and damping (N s/m) every scene is held to: the device's own. The
-    configuration's are checked when a scene loads, where ``allow_unsafe_stiffness`` may lift them."""
-    return device_limits.get("max_stiffness", np.inf), device_limits.get("max_damping", np.inf)
-
-
-def hold_to_limits(limits: dict, control: np.ndarray, safety: np.ndarray) -> None:
-    """Write the limits in force into the loop's safety parameters and damping bound."""
-    safety[SP.max_force], safety[SP.max_continuous] = limits["max_force"], limits["max_continuous_force"]
-    control.f8[L.CT.max_damping] = limits["max_damping"]
+def assemble(config: Config, device: DeviceInfo = DeviceInfo(), *, pinned: bool = True) -> ServoParams:
+    """The one recipe of a loop's parameters, for a live server, a re-simulation and a playback
+    alike, so that live and re-simulated runs agree: ``config`` held to ``device``'s own limits
+    (``pinned``: the loop will have a CPU of its own)."""
+    return ServoParams(config, device, pinned)

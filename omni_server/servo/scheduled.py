@@ -22,16 +22,16 @@ from ..rendering.bvh import Mesh
 from ..words import Words
 from . import loop as L
 from .clock import monotonic_ns
-from .shared import Geometry, GeometrySlots, RingArrays, Shared
+from .shared import Geometry, GeometrySlots, RingArrays
 
 #: Every array the loop takes, by its path in LoopArgs, then the loop's own (counters, scratch).
-ARRAYS = ("driver.state", "driver.params", "driver.table", "arm",
-          "shared.control.f8", "shared.control.i8", "shared.safety", "shared.feedback.f8", "shared.feedback.i8",
+ARRAYS = ("servo.driver.state", "servo.driver.params", "servo.driver.table", "servo.arm",
+          "servo.control.f8", "servo.control.i8", "servo.safety", "servo.ls", "feedback.f8", "feedback.i8",
           *(f"geometry.{side}.{field}" for side in ("shared", "private")
             for field in ("meta.f8", "meta.i8", "near", "materials", "effects")),
           *(f"geometry.arena.{field}" for field in Mesh._fields), "geometry.every",
-          "ring.f8", "ring.i8", "ring.head", "ls", "lc", "ts", "ext")  # fmt: skip
-#: Each array's entry by its path, dots as underscores: ``A.shared_control_f8``.
+          "ring.f8", "ring.i8", "ring.head", "lc", "ts", "ext")  # fmt: skip
+#: Each array's entry by its path, dots as underscores: ``A.servo_control_f8``.
 A = namedtuple("Arrays", [path.replace(".", "_") for path in ARRAYS])(*range(len(ARRAYS)))
 T_KIND = 0  # the table's first word: the driver's kind
 T_ARRAYS = 1
@@ -96,11 +96,12 @@ def scheduled_tick(user, stop):
     and stop (the device failed). Returns 1 once the loop is done, else 0."""
     t = carray(user, (N_TABLE,), np.int64)
     f8, i8 = np.float64, np.int64
-    control = Words(_a1(t, A.shared_control_f8, f8), _a1(t, A.shared_control_i8, i8))
+    control = Words(_a1(t, A.servo_control_f8, f8), _a1(t, A.servo_control_i8, i8))
     args = L.LoopArgs(
-        DriverIO(t[T_KIND], _a1(t, A.driver_state, f8), _a1(t, A.driver_params, f8), _a2(t, A.driver_table, f8)),
-        _a1(t, A.arm, f8),
-        Shared(control, _a1(t, A.shared_safety, f8), Words(_a1(t, A.shared_feedback_f8, f8), _a1(t, A.shared_feedback_i8, i8))),
+        L.Servo(DriverIO(t[T_KIND], _a1(t, A.servo_driver_state, f8), _a1(t, A.servo_driver_params, f8),
+                         _a2(t, A.servo_driver_table, f8)),
+                _a1(t, A.servo_arm, f8), control, _a1(t, A.servo_safety, f8), _a1(t, A.servo_ls, f8)),
+        Words(_a1(t, A.feedback_f8, f8), _a1(t, A.feedback_i8, i8)),
         Geometry(_slots(t, A.geometry_shared_meta_f8, A.geometry_shared_meta_i8, A.geometry_shared_near,
                         A.geometry_shared_materials, A.geometry_shared_effects),
                  _slots(t, A.geometry_private_meta_f8, A.geometry_private_meta_i8, A.geometry_private_near,
@@ -109,8 +110,7 @@ def scheduled_tick(user, stop):
                       _a2(t, A.geometry_arena_tri_obj, np.int32), _a2(t, A.geometry_arena_two_sided, np.bool_),
                       _a3(t, A.geometry_arena_lo, f8), _a3(t, A.geometry_arena_hi, f8), _a3(t, A.geometry_arena_trees, i8)),
                  _a1(t, A.geometry_every, i8)),
-        RingArrays(_a2(t, A.ring_f8, f8), _a2(t, A.ring_i8, i8), _a1(t, A.ring_head, i8)),
-        _a1(t, A.ls, f8))  # fmt: skip
+        RingArrays(_a2(t, A.ring_f8, f8), _a2(t, A.ring_i8, i8), _a1(t, A.ring_head, i8)))  # fmt: skip
     lc, work = _a1(t, A.lc, i8), L.Scratch(_a1(t, A.ts, i8), _a1(t, A.ext, f8))
     now = monotonic_ns(work.ts)
     if control.i8[L.CT.running] == 0:
@@ -128,10 +128,10 @@ class ScheduledLoop:
     address of its table. Keep it alive while the scheduler may call."""
 
     def __init__(self, args: L.LoopArgs):
-        self.control = args.shared.control
+        self.control = args.servo.control
         self.lc = np.zeros(L.N_LOOP_COUNTERS, dtype=np.int64)
         arrays = dict(leaves(args)) | {"lc": self.lc, "ts": np.zeros(2, dtype=np.int64), "ext": np.zeros(3)}
-        kind = arrays.pop("driver.kind")
+        kind = arrays.pop("servo.driver.kind")
         assert set(arrays) == set(ARRAYS), set(arrays) ^ set(ARRAYS)  # the table names every array the loop takes
         self.table = np.zeros(N_TABLE, dtype=np.int64)
         self.table[T_KIND] = kind

@@ -191,3 +191,71 @@ def start_keeper(cpu: int, beside_fifo: bool) -> subprocess.Popen:
     as the server (the main thread)."""
     return subprocess.Popen([sys.executable, "-c", KEEPER, str(cpu), "nice" if beside_fifo else "idle"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)  # fmt: skip
+
+
+def servo_cpu(servo) -> int | None:
+    """The CPU the loop will be pinned to for ``[servo]`` settings ``servo``, or None."""
+    cpus = sorted(PROCESS_CPUS)
+    if not servo.pin or len(cpus) < 2:
+        return None
+    return servo.cpu if servo.cpu >= 0 else cpus[-1]
+
+
+#: How long a thread may hold the GIL while another waits for it (s), while a server runs.
+GIL_SWITCH_S = 0.0005
+
+
+class Placement:
+    """The process kept out of the servo's way for one run (``[servo]`` settings ``servo``): the
+    other threads off its CPU, a short GIL switch interval, its memory locked, and the keeper.
+    ``take`` before the threads start, ``settle`` once the servo thread runs, ``undo`` after it
+    stopped: safe to call again, and after a ``take`` that failed half way."""
+
+    def __init__(self, servo):
+        self.cpu, self.lock, self.keep = servo_cpu(servo), servo.lock_memory, servo.keeper
+        self.warnings: list[str] = []
+        self.keeper: subprocess.Popen | None = None
+        self._affinity: set[int] | None = None  # the calling thread's, while it keeps off the servo's CPU
+        self._switch_s: float | None = None  # the process's GIL switch interval before
+
+    def take(self) -> None:
+        SERVO_CPU[:] = [] if self.cpu is None else [self.cpu]
+        if self.cpu is not None and self._affinity is None:
+            # Threads and processes made from here on (the feed, the edge, zenoh's) inherit the
+            # creating thread's CPU affinity: keep them all off the servo's CPU.
+            self._affinity = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, set(PROCESS_CPUS) - {self.cpu})
+        if self._switch_s is None:
+            # A thread that wants the GIL waits for the holder to let go, by default up to 5 ms: the
+            # zenoh feeder's latency is at stake while the live view or the recorder holds it.
+            # (bench view: the state's p99 beside a served view 1025 -> 787 us, with a viewer 2514 -> 1398 us.)
+            self._switch_s = sys.getswitchinterval()
+            sys.setswitchinterval(GIL_SWITCH_S)
+        if self.lock and (warning := lock_memory()):
+            self.warnings.append(warning)
+
+    def settle(self, servo_tid: int, realtime: bool, owns_clock: bool) -> None:
+        """The keeper on the servo's CPU (its policy follows the servo's), and every other
+        thread off it: those made before the server (zenoh's, numba's) too."""
+        if self.keep and self.cpu is not None and self.keeper is None:
+            self.keeper = start_keeper(self.cpu, beside_fifo=realtime)
+        clear_cpu(self.cpu, keep=servo_tid, reset_policy=not owns_clock)
+
+    def unsettle(self) -> None:
+        """The keeper stopped."""
+        if self.keeper is not None:
+            self.keeper.kill()
+            self.keeper.wait()
+            self.keeper = None
+
+    def undo(self) -> None:
+        self.unsettle()
+        if self._affinity is not None:
+            os.sched_setaffinity(0, self._affinity)
+            self._affinity = None
+        if self._switch_s is not None:
+            sys.setswitchinterval(self._switch_s)
+            self._switch_s = None
+        SERVO_CPU[:] = []  # helpers made from now on may use every CPU again
+        if self.lock:
+            unlock_memory()

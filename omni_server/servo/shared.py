@@ -50,15 +50,6 @@ class RingArrays(NamedTuple):
     head: np.ndarray
 
 
-class Shared(NamedTuple):
-    """The words the shell and the loop share: ``control`` (servo/loop.py CONTROL), the safety
-    parameters (rendering/safety.py PARAMS) and ``feedback`` (FEEDBACK)."""
-
-    control: Words
-    safety: np.ndarray
-    feedback: Words
-
-
 class Ring:
     """``capacity`` tick records; ``head[0]`` counts the records ever written."""
 

@@ -2,22 +2,25 @@
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..device import DeviceInfo
 
 
 @runtime_checkable
 class BridgeHost(Protocol):
     """The bridge publishes the host's ticks and answers for it: ``config`` (config.Config),
-    ``scene`` (scene.Scene), ``limits`` (the limits in force, SI), ``safety`` (the loop's safety
+    ``scene`` (scene.Scene), ``limits`` (device.DeviceInfo: the limits in force and the device's capabilities), ``safety`` (the loop's safety
     parameters, for the force limit in force), ``period_ns``, ``dropped_records``, ``notes``
     (notes.Notes, what ``note`` posts) and ``clock_offset_ns`` (the ticks' clock to wall-clock time). Commands
     raise an ``OmniError`` (or wire.WireError) to refuse."""
 
     config: object
     scene: object
-    limits: dict
+    limits: DeviceInfo
     safety: np.ndarray
     period_ns: int
     notes: object
