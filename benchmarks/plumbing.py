@@ -9,7 +9,7 @@ Files are read with ``git show REV:path`` and listed with ``git ls-tree -r --nam
 files from disk. Standard library only. What is counted:
 
 1. Entry points: the parameters (every kind, ``self`` included) of each def named servo_tick,
-   loop_tick, run_loop or resimulate anywhere in omni_server/ (one row per place it is defined;
+   render, loop_tick, run_loop or resimulate anywhere in omni_server/ (one row per place it is defined;
    methods are named Class.method); the width of the tuple ``Server._args`` returns, and of the
    ARRAYS tuple in drivers/openhaptics.py: literal elements plus starred ones expanded where the
    source says how wide they are (``*x.arrays()``: the tuple every def ``arrays`` returns;
@@ -28,15 +28,26 @@ files from disk. Standard library only. What is counted:
    omni_server.__main__ importing cli is the entry point and is not counted. importlib calls
    are not seen.
 5. Occurrences of the text "DESIGN.md" in the files under omni_server/ and tests/.
+6. The longest class and the longest function (lines, decorators excluded), and the classes over
+   150 lines, anywhere in omni_server/.
+7. Files touched to make a change (``benchmarks/changes/*.patch``: a tick field, a sink, a driver,
+   each made for real on a scratch branch, its header saying the change and its base revision):
+   the files the patch touches, and whether it applies to its base (``git apply --check`` on a
+   scratch index, nothing checked out).
+8. With ``--walk``: the configuration's walk while a server is built, run and stopped
+   (``benchmarks/config_walk.py``, run on a scratch worktree of each revision): the modules that
+   read it, in order, and its climbs, steps to a module of a higher import layer.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import json
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 PKG = "omni_server"
@@ -144,7 +155,7 @@ def tuple_width(t: ast.Tuple, modules: dict[str, ast.Module]) -> str:
 
 def entry_points(tree: Tree) -> dict[str, str]:
     modules, rows = tree.modules(), {}
-    for fname in ("servo_tick", "loop_tick", "run_loop", "resimulate"):
+    for fname in ("servo_tick", "render", "loop_tick", "run_loop", "resimulate"):
         for module, m in modules.items():
             for q, f in defs(m):
                 if q.split(".")[-1] == fname and not isinstance(f, ast.ClassDef):
@@ -287,6 +298,66 @@ def design_refs(tree: Tree) -> dict[str, str]:
     return {"DESIGN.md references (omni_server/, tests/)": f"{sum(counts)} in {sum(c > 0 for c in counts)} files"}
 
 
+# -- 6. longest ----------------------------------------------------------------------------------
+
+def longest(tree: Tree) -> dict[str, str]:
+    spans = {"class": [], "function": []}
+    for module, m in tree.modules().items():
+        for q, node in defs(m):
+            kind = "class" if isinstance(node, ast.ClassDef) else "function"
+            spans[kind].append((node.end_lineno - node.lineno + 1, f"{short(module)}.{q}"))
+    rows = {}
+    for kind, found in spans.items():
+        n, name = max(found) if found else (0, "-")
+        rows[f"longest {kind}"] = f"{name} ({n})"
+    rows["classes over 150 lines"] = str(sum(n > 150 for n, _ in spans["class"]))
+    return rows
+
+
+# -- 7. changes -----------------------------------------------------------------------------------
+
+def patch_header(text: str) -> dict[str, str]:
+    """The ``Key: value`` lines before a patch's first diff."""
+    head = text.split("\ndiff --git", 1)[0]
+    return {k.strip().lower(): v.strip() for k, _, v in (line.partition(":") for line in head.splitlines()) if v}
+
+
+def changes(repo: Path) -> dict[str, list[str]]:
+    rows = {}
+    for path in sorted((repo / "benchmarks" / "changes").glob("*.patch")):
+        text = path.read_text()
+        head = patch_header(text)
+        files = sorted(set(re.findall(r"^diff --git a/(\S+) b/", text, flags=re.M)))
+        with tempfile.TemporaryDirectory() as scratch:
+            env = {"GIT_INDEX_FILE": str(Path(scratch) / "index"), "PATH": "/usr/bin:/bin"}
+            git = ["git", "-C", str(repo)]
+            ok = (subprocess.run([*git, "read-tree", head.get("base", "HEAD")], env=env, capture_output=True).returncode == 0
+                  and subprocess.run([*git, "apply", "--cached", "--check", str(path)], env=env, capture_output=True).returncode == 0)
+        rows[path.stem] = [head.get("change", "?"), head.get("base", "?"), str(len(files)), "yes" if ok else "NO", " ".join(files)]
+    return rows
+
+
+# -- 8. the config's walk -------------------------------------------------------------------------
+
+def walk(tree: Tree) -> dict[str, str]:
+    """Run benchmarks/config_walk.py on the tree (a scratch worktree for a revision)."""
+    script = tree.repo / "benchmarks" / "config_walk.py"
+    with tempfile.TemporaryDirectory() as scratch:
+        where = tree.repo
+        if tree.rev is not None:
+            where = Path(scratch) / "tree"
+            tree.git("worktree", "add", "--detach", "-q", str(where), tree.rev)
+        try:
+            run = subprocess.run([sys.executable, str(script), str(where)], capture_output=True, text=True, cwd=scratch)
+        finally:
+            if tree.rev is not None:
+                tree.git("worktree", "remove", "--force", str(where))
+    if run.returncode != 0:
+        return {"config walk": f"failed: {run.stderr.strip().splitlines()[-1:]}"}
+    found = json.loads(run.stdout.strip().splitlines()[-1])
+    return {"config walk": " > ".join(found["walk"]), "climbs": str(found["climbs"]), "config reads": str(found["reads"])}
+
+
 # -- output ---------------------------------------------------------------------------------------
 
 def table(title: str, columns: list[str], rows: dict[str, list[str]], note: str = "") -> None:
@@ -310,6 +381,7 @@ def main() -> None:
     ap.add_argument("revs", nargs="+", help="git revisions, one column each")
     ap.add_argument("--worktree", action="store_true", help="add a last column for the working tree")
     ap.add_argument("--repo", type=Path, default=Path(__file__).resolve().parents[1])
+    ap.add_argument("--walk", action="store_true", help="8: run a server of each column (compiles its loop: minutes)")
     args = ap.parse_args()
     trees = [Tree(args.repo, r) for r in args.revs] + ([Tree(args.repo, None)] if args.worktree else [])
     cols = [t.name for t in trees]
@@ -334,6 +406,17 @@ def main() -> None:
           "   upper = servo, drivers, recording, transport, server, cli, scene; __main__ -> cli not counted")
 
     table("5. references", cols, side_by_side([design_refs(t) for t in trees]))
+
+    table("6. longest class and function (lines)", cols, side_by_side([longest(t) for t in trees]))
+
+    table("7. files touched by a change (benchmarks/changes)", ["change", "base", "files", "applies", "which"], changes(args.repo))
+
+    if args.walk:
+        walks = [walk(t) for t in trees]
+        table("8. the config's walk (climbs: steps up an import layer)", cols,
+              {k: v for k, v in side_by_side(walks).items() if k != "config walk"})  # fmt: skip
+        for name, w in zip(cols, walks):
+            print(f"\nconfig walk at {name}: {w['config walk']}")
 
     for name, (_, lines) in zip(cols, found):
         print(f"\nimports up a layer at {name}:")

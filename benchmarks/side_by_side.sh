@@ -10,7 +10,7 @@ for round in 1 2; do
   for side in old new; do
     if [ $side = old ]; then pp=$old; else pp=$here; fi
     for b in rendering servo; do
-      (cd /tmp && PYTHONPATH=$pp OMNI_NUMBA_CACHE=/tmp/side_by_side-numba-$side "$here/.venv/bin/python" -m omni_server.cli bench $b \
+      (cd /tmp && OMNI_NUMBA_CACHE=/tmp/side_by_side-numba-$side "$here/.venv/bin/python" "$here/benchmarks/in_tree.py" "$pp" -m omni_server.cli bench $b \
         > "$out/$b-$side-$round.json" 2> "$out/$b-$side-$round.err")
       echo "$b $side $round rc $?"
     done

@@ -1,9 +1,10 @@
 """Per-tick cost of ``loop_tick`` (20,000 ticks, no clock waits) and of re-simulation, for the
-omni_server on PYTHONPATH: old (before the plumbing refactor, flat arguments) or new (LoopArgs).
+omni_server imported: old (before the plumbing refactor, flat arguments) or new (LoopArgs, with
+the control words under ``shared`` before the second redesign step, under ``servo`` after it).
 
     git worktree add /tmp/before c6f724d
-    PYTHONPATH=/tmp/before OMNI_NUMBA_CACHE=/tmp/before-numba python benchmarks/tick_cost.py tests/data/recorded_before_the_plumbing_refactor.mcap 5
-    PYTHONPATH=. OMNI_NUMBA_CACHE=/tmp/after-numba python benchmarks/tick_cost.py tests/data/recorded_before_the_plumbing_refactor.mcap 5
+    OMNI_NUMBA_CACHE=/tmp/before-numba python benchmarks/in_tree.py /tmp/before benchmarks/tick_cost.py tests/data/recorded_before_the_plumbing_refactor.mcap 5
+    OMNI_NUMBA_CACHE=/tmp/after-numba python benchmarks/tick_cost.py tests/data/recorded_before_the_plumbing_refactor.mcap 5
 
 Alternate the two a few times: the machine is shared. Prints microseconds of CPU per tick per repetition, each the median of many batches.
 """
@@ -21,14 +22,15 @@ args = server._args()
 new = hasattr(L, "LoopArgs")
 if new:
     @njit(nogil=True)
-    def spin(args, n, t0):
+    def spin(args, control, n, t0):
         lc = np.zeros(L.N_LOOP_COUNTERS, dtype=np.int64); work = L.scratch()
-        L.loop_start(args.shared.control, lc, t0)
+        L.loop_start(control, lc, t0)
         for i in range(n):
             now = t0 + (i % 500) * 1_000_000
             L.loop_tick(args, lc, work, now); lc[L.LC.deadline] = now + 1_000_000
         return lc[L.LC.tick]
-    run = lambda n, t0: spin(args, n, t0)
+    control = args.servo.control if hasattr(args, "servo") else args.shared.control
+    run = lambda n, t0: spin(args, control, n, t0)
 else:
     @njit(nogil=True)
     def spin(kind, dstate, dparams, dtable, arm, control, safety, feedback, ls, g_meta, g_near, g_mat, g_eff, p_meta, p_near, p_mat, p_eff, arena, ring_f8, ring_i8, head, n, t0):
