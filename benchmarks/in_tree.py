@@ -3,8 +3,10 @@
     python benchmarks/in_tree.py TREE -m omni_server.cli bench servo
     python benchmarks/in_tree.py TREE benchmarks/tick_cost.py RECORDING 5
 
-PYTHONPATH is not enough: the editable install's import hook finds this checkout's omni_server
-before sys.path is searched, so it is taken out first.
+The tree goes first on sys.path and the editable install's import hook (which serves this
+checkout) is taken out, so the tree's omni_server is imported from whatever directory this is run
+in; PYTHONPATH alone loses to the current directory for ``python -c`` and ``python -m`` run from
+a checkout.
 """
 
 import runpy
