@@ -333,7 +333,10 @@ def changes(repo: Path) -> dict[str, list[str]]:
             git = ["git", "-C", str(repo)]
             ok = (subprocess.run([*git, "read-tree", head.get("base", "HEAD")], env=env, capture_output=True).returncode == 0
                   and subprocess.run([*git, "apply", "--cached", "--check", str(path)], env=env, capture_output=True).returncode == 0)
-        rows[path.stem] = [head.get("change", "?"), head.get("base", "?"), str(len(files)), "yes" if ok else "NO", " ".join(files)]
+        code = sum(f.startswith(PKG + "/") for f in files)
+        tests = sum(f.startswith("tests/") for f in files)
+        counts = f"{len(files)} ({code} code, {tests} tests, {len(files) - code - tests} other)"
+        rows[path.stem] = [head.get("change", "?"), head.get("base", "?"), counts, "yes" if ok else "NO", " ".join(files)]
     return rows
 
 

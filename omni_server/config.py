@@ -66,12 +66,14 @@ class DeviceConfig:
 
     @staticmethod
     def defaults_for(table: dict) -> dict:
-        """A model's nominal limits are the defaults of the fields the table leaves out."""
+        """A model's arm and nominal limits are the defaults of the fields the table leaves out."""
         model = table.get("model", "omni")
         m = MODELS.get(model) if isinstance(model, str) else None  # a wrong type is refused with the field
         if m is None:
             return {}
-        return {"max_force": m.max_force, "max_stiffness": m.max_stiffness, "max_damping": m.max_damping,
+        a = m.arm
+        return {"L1": a.L1, "L2": a.L2, "L3": a.L3, "A": a.A, "waist": a.waist, "shoulder": a.shoulder, "elbow": a.elbow,
+                "max_force": m.max_force, "max_stiffness": m.max_stiffness, "max_damping": m.max_damping,
                 "max_continuous_force": m.max_continuous_force}  # fmt: skip
 
     def problems(self) -> list[tuple[str, str]]:

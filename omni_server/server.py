@@ -146,8 +146,7 @@ class Server(ServerCommands):
                  self.placement.unsettle)])  # fmt: skip
 
     def _open_device(self) -> None:
-        """Open the device and, from now on, hold every scene and parameter to the lower of its
-        own limits and the configuration's; centre the first cover on the tip it reports."""
+        """Open the device; from now on its own limits bound every scene and parameter too."""
         self.driver.open()
         self.params.hold_to(self.driver.device_info())
         self.feed.hold_materials_to(*self.params.material_limits)
@@ -187,7 +186,8 @@ class Server(ServerCommands):
         return outcome.recording_stopped(self)
 
     def driver_description(self) -> dict:
-        return self.driver.describe()
+        """The driver's description and the limits its device reported (a re-simulation keeps to them)."""
+        return {**self.driver.describe(), "limits": self.driver.device_info().limits()}
 
     @property
     def dropped_records(self) -> int:

@@ -40,6 +40,23 @@ def test_every_driver_kernel_has_the_one_shape():
 def test_the_kind_codes_are_distinct_and_the_guide_names_every_place():
     codes = [entry.kind for entry in drivers.DRIVERS.values()]
     assert len(set(codes)) == len(codes)
-    for place in ("drivers/settings.py", "drivers/__init__.py", "drivers/base.py", "drivers/dispatch.py", "device.py"):
+    for place in ("drivers/settings.py", "drivers/__init__.py", "drivers/base.py", "drivers/dispatch.py", "device.py", "config.py"):
         assert place in GUIDE, place
         assert (ROOT / "omni_server" / place).exists(), place
+
+
+def test_a_models_arm_is_the_default_of_the_device_table():
+    # The guide says a new model's arm reaches every kernel; [device] had the Omni's defaults whatever the model.
+    from dataclasses import replace
+
+    from omni_server.config import load_config
+    from omni_server.device import MODELS
+    from omni_server.kinematics import Arm
+
+    touch = MODELS["touch"]
+    MODELS["touch"] = replace(touch, arm=Arm(0.2, 0.15, -0.01, 0.02, (-1.0, 1.0), (0.0, 1.5), (-1.0, 0.5)))
+    try:
+        assert load_config(None, ['device.model="touch"']).device.arm == MODELS["touch"].arm
+        assert load_config(None, ['device.model="touch"', "device.L1=0.21"]).device.arm.L1 == 0.21, "a field given wins"
+    finally:
+        MODELS["touch"] = touch

@@ -386,8 +386,7 @@ class OpenHapticsDriver(Driver):
         return DriverError(name, f"at tick {tick} (internal code {internal}); the force went to zero in that tick", hint)
 
     def describe(self) -> dict:
-        return {"kind": self.name, "library": self.hd.path, "device_name": self.device_name, **self.identity,
-                "limits": self._device.limits()}  # fmt: skip
+        return {"kind": self.name, "library": self.hd.path, "device_name": self.device_name, **self.identity}
 
     def device_info(self) -> DeviceInfo:
         return self._device

@@ -148,7 +148,7 @@ class Recorder:
     def start(self) -> None:
         s = self.server
         offset = s.clock_offset_ns
-        metadata = run_metadata(s.config, s.scene, s.driver.describe(), s.start_tip, offset)
+        metadata = run_metadata(s.config, s.scene, s.driver_description(), s.start_tip, offset)
         self.writer = RecordingWriter(self.path, s.config.zenoh.device, metadata, offset, s.config.device.arm)
         now = python_monotonic_ns()
         self.writer.scene(now, s.scene)
