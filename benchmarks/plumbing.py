@@ -17,7 +17,8 @@ files from disk. Standard library only. What is counted:
 2. Hand-numbered constants: module-level assignments in omni_server/**/*.py to UPPER_CASE names
    whose value is an int literal, a negative one, a sum of two or more names (dotted allowed) and
    ints (``A + 3``, ``A + rf.N_OUT``), or a tuple of such (each target counts), or ``range(n)``
-   unpacked. ``1 << k`` flags, floats and ``COL["x"]`` lookups are not counted. Per prefix (the
+   unpacked. ``1 << k`` flags, floats and ``COL["x"]`` lookups are not counted; the tick record's
+   ``C_*`` offsets are counted apart, whatever their values are written as. Per prefix (the
    text before the first underscore) where a prefix has >= 2 in some column; a "layout" is a
    (module, prefix) pair with >= 2 such constants.
 3. Lines (``str.splitlines``) of the main modules, of all omni_server/**/*.py, and of every
@@ -228,7 +229,12 @@ def constants(tree: Tree) -> tuple[dict[str, str], dict[str, int]]:
         prefixes[p] = prefixes.get(p, 0) + 1
         per_module[module, p] = per_module.get((module, p), 0) + 1
     layouts = sum(n >= 2 for n in per_module.values())
-    return {"hand-numbered constants": str(len(found)), "layouts (module, prefix) with >= 2": str(layouts)}, prefixes
+    # The tick record's offsets were kept by hand as C_* names whatever their values were written as.
+    kept = sum(1 for m in tree.modules().values() for s in m.body if isinstance(s, ast.Assign)
+               for t in s.targets for n in (t.elts if isinstance(t, ast.Tuple) else [t])
+               if isinstance(n, ast.Name) and n.id.startswith("C_"))  # fmt: skip
+    return {"hand-numbered constants": str(len(found)), "layouts (module, prefix) with >= 2": str(layouts),
+            "record offsets kept by hand (C_*)": str(kept)}, prefixes  # fmt: skip
 
 
 # -- 3. sizes -------------------------------------------------------------------------------------
