@@ -32,12 +32,12 @@ ENVELOPE_SPEEDS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 
 
 @njit(cache=True, nogil=True)
-def _time_kernel(path, mesh, near, max_slide, materials, effects, state, out, durations):
+def _time_kernel(path, world, near, max_slide, state, out, durations):
     ts = np.zeros(2, dtype=np.int64)
     vel = np.zeros(3)
     for i in range(path.shape[0]):
         t0 = monotonic_ns(ts)
-        rf.render(path[i], vel, rf.World(mesh, materials, effects, 0), near, near.shape[0], max_slide, state, out)
+        rf.render(path[i], vel, world, near, near.shape[0], max_slide, state, out)
         durations[i] = monotonic_ns(ts) - t0
 
 
@@ -61,7 +61,7 @@ def kernel_cost(scene, obj: int, ticks: int = 20000) -> dict:
     state = rf.new_state(point + 0.001 * normal)
     out, durations = np.empty(rf.N_OUT), np.empty(ticks, dtype=np.int64)
     near = np.arange(len(scene.objects), dtype=np.int64)
-    args = (scene.mesh, near, 0.003, scene.materials, scene.effects_array, state, out)
+    args = (rf.World(scene.mesh, scene.materials, scene.effects_array, 0), near, 0.003, state, out)
     _time_kernel(path[:10], *args, durations[:10])
     _time_kernel(path, *args, durations)
     return {"scene": scene.name, "triangles": int(len(scene.tris)), **_stats_ns(durations)}

@@ -104,7 +104,7 @@ class World(NamedTuple):
     n_effects: int
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def render(goal_arr, vel_arr, world, objects, n_objects, max_slide, state, out):
     """One tick. goal_arr: tip position (3,) m; vel_arr: tip velocity (3,) m/s; ``world`` a World,
     of whose objects ``objects[:n_objects]`` may be touched; max_slide: the farthest (m) the proxy

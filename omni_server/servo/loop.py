@@ -146,7 +146,7 @@ class Servo(NamedTuple):
     ls: np.ndarray
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def servo_tick(servo, scene, tick, env, ext, rec, row):
     """Steps 1-6 of tick ``tick`` of ``servo`` (a Servo) and its record in row ``row`` of ``rec``
     (a RingArrays or any pair of f8/i8 record views), all but the timing fields; ``scene`` a
