@@ -252,6 +252,8 @@ def _cmd_run(config: Config, args) -> int:
 def _run_overrides(args) -> list[str]:
     """The shorthands of run and replay, as --set overrides (they win over --set)."""
     out = _foxglove_overrides(args.foxglove) if getattr(args, "foxglove", None) is not None else []
+    if getattr(args, "ros2", None) is not None:
+        out += ["ros2.enabled=true"] + ([f"ros2.router={json.dumps(args.ros2)}"] if args.ros2 else [])
     if args.command != "run":
         return out
     pairs = {"scene": "scene.path", "driver": "driver.kind", "script": "driver.sim.script", "operator": "driver.sim.operator", "rate": "servo.rate_hz"}
@@ -484,6 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--record", nargs="?", const="", metavar="PATH", help="record every tick to MCAP (default path: [recording] directory)")
     run.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
                      help="serve the live view to Foxglove (default: [foxglove], ws://127.0.0.1:8765)")  # fmt: skip
+    run.add_argument("--ros2", nargs="?", const="", metavar="ENDPOINT",
+                     help="join the ROS 2 graph through the rmw_zenoh router at ENDPOINT (default: [ros2] router, tcp/127.0.0.1:7447)")  # fmt: skip
     run.set_defaults(handler=_cmd_run)
 
     def client_command(name, help_text, handler):
@@ -523,6 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--record", metavar="OUT", help="with --resimulate: record the re-simulated ticks to OUT")
     rp.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
                     help="serve the replay to Foxglove too (default: [foxglove], ws://127.0.0.1:8765)")  # fmt: skip
+    rp.add_argument("--ros2", nargs="?", const="", metavar="ENDPOINT",
+                    help="put the replay on the ROS 2 graph through the rmw_zenoh router at ENDPOINT (default: [ros2] router)")  # fmt: skip
     rp.set_defaults(handler=_cmd_replay)
 
     rc = commands.add_parser("recover", help="rewrite a truncated recording (the recorder was killed) into a valid one")

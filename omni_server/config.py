@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import reprlib
 import stat
 import sys
@@ -214,11 +215,38 @@ class FoxgloveConfig:
 
 
 @dataclass(frozen=True)
+class Ros2Config:
+    """``[ros2]``: the device as a node on a ROS 2 graph over rmw_zenoh; no ROS is needed here."""
+
+    enabled: bool = setting(False, doc="publish to ROS 2 and take its forces (run --ros2, replay --ros2)")
+    router: str = setting("tcp/127.0.0.1:7447", doc="the rmw_zenoh router to join (rmw_zenohd's own endpoint)")
+    domain_id: int = setting(-1, ge=-1, le=232, doc="ROS_DOMAIN_ID (-1: the environment's ROS_DOMAIN_ID, else 0)")
+    namespace: str = setting("", doc="the node's namespace (empty: /<zenoh.device>, e.g. /omni0)")
+    node: str = setting("omni_server", doc="the node's name")
+    force_ttl_s: float = setting(0.1, gt=0.0, le=1.0, doc="a force from ROS lasts this long unless a new one comes (s)")
+    tf_hz: float = setting(50.0, gt=0.0, le=1000.0, doc="rate of /tf (Hz)")
+    router_wait_s: float = setting(3.0, gt=0.0, le=60.0, doc="how long to wait for the router at start (s)")
+
+    def problems(self) -> list[tuple[str, str]]:
+        bad = []
+        if self.namespace and (not self.namespace.startswith("/") or self.namespace.endswith("/") or not NAME.match(self.namespace[1:])):
+            bad.append(("namespace", "a ROS namespace: /, then names of letters, digits and _ separated by /"))
+        if not NAME.match(self.node) or "/" in self.node:
+            bad.append(("node", "a ROS node name: letters, digits and _, not starting with a digit"))
+        return bad
+
+
+#: A ROS name's tokens (design.ros2.org, "Topic and Service name mapping"): alphanumerics and
+#: underscores, not starting with a digit, separated by slashes.
+NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one attribute per TOML table.
 
     A sink's section is the attribute of its name in ``sinks.SINKS`` (``zenoh``, ``recording``,
-    ``foxglove``), of that entry's settings class; a test keeps the two in step.
+    ``foxglove``, ``ros2``), of that entry's settings class; a test keeps the two in step.
     """
 
     device: DeviceConfig = field(default_factory=DeviceConfig)
@@ -229,6 +257,7 @@ class Config:
     control: ControlConfig = field(default_factory=ControlConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
 
 
 # --- what a user gives: files, TOML text, numbers; and how errors quote it back -----------------

@@ -20,13 +20,14 @@ A sink is fed in one of two ways (``Entry.attach``, docs/new-sink.md):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import Config, FoxgloveConfig, RecordingConfig, ZenohConfig
+from .config import Config, FoxgloveConfig, RecordingConfig, Ros2Config, ZenohConfig
 from .outputs import output_file
 
 #: The commands that run sinks.
@@ -75,7 +76,22 @@ class Entry:
 def _zenoh_enabled(config: Config, args) -> bool:
     """[zenoh] enabled; in a replay, also when nothing else shows it."""
     # A replay shown nowhere else publishes over zenoh whatever [zenoh] says: it would play to nobody.
-    return config.zenoh.enabled or (args.command == "replay" and not config.foxglove.enabled)
+    return config.zenoh.enabled or (args.command == "replay" and not config.foxglove.enabled and not config.ros2.enabled)
+
+
+def beside_ros2(config: Config) -> ZenohConfig:
+    """[zenoh], beside a ROS 2 node: where it would listen on the rmw_zenoh router's own endpoint
+    (both default to port 7447 on loopback), it joins the router there instead, and its clients
+    reach it through the router at the address they always used."""
+    zc, router = config.zenoh, config.ros2.router
+    if not config.ros2.enabled or zc.config_file or not any(same_endpoint(e, router) for e in zc.listen):
+        return zc
+    return dataclasses.replace(zc, listen=tuple(e for e in zc.listen if not same_endpoint(e, router)), connect=(*zc.connect, router))
+
+
+def same_endpoint(a: str, b: str) -> bool:
+    """Whether two zenoh endpoints name one socket on this machine (localhost is 127.0.0.1)."""
+    return a.replace("localhost", "127.0.0.1").split("#")[0] == b.replace("localhost", "127.0.0.1").split("#")[0]
 
 
 def _record_path(config: Config, args) -> dict:
@@ -93,7 +109,7 @@ def _recorded(recorder) -> dict:
 SINKS: dict[str, Entry] = {
     "zenoh": Entry(
         "omni_server.transport.bridge:open_bridge", frozenset(COMMANDS), settings=ZenohConfig, enabled=_zenoh_enabled,
-        arguments=lambda config, args: {"zc": config.zenoh, "replay": args.command == "replay"},
+        arguments=lambda config, args: {"zc": beside_ros2(config), "replay": args.command == "replay"},
     ),
     "foxglove": Entry(
         "omni_server.transport.foxglove:FoxgloveView", frozenset(COMMANDS), settings=FoxgloveConfig,
@@ -101,6 +117,10 @@ SINKS: dict[str, Entry] = {
         interval=lambda config: 1.0 / config.foxglove.display_hz,
         # The address said on stdout: [foxglove] port may be 0, any free one.
         announce=lambda view, config: f"foxglove view on ws://{config.foxglove.host}:{view.port}",
+    ),
+    "ros2": Entry(
+        "omni_server.transport.ros2_node:Ros2Node", frozenset(COMMANDS), settings=Ros2Config,
+        enabled=lambda config, args: config.ros2.enabled, arguments=lambda config, args: {"rc": config.ros2, "replay": args.command == "replay"},
     ),
     "recording": Entry(
         "omni_server.recording.writer:Recorder", frozenset({"run"}), settings=RecordingConfig, attach=SERVICE,

@@ -99,7 +99,7 @@ def test_a_replay_feeds_the_same_row_every_played_tick(probe, monkeypatch, capsy
 
 
 def every_sink_enabled(*overrides) -> Config:
-    return load_config(None, ["zenoh.enabled=true", "foxglove.enabled=true", *overrides])
+    return load_config(None, ["zenoh.enabled=true", "foxglove.enabled=true", "ros2.enabled=true", *overrides])
 
 
 def names(config: Config, command: str, record=None) -> list[str]:
@@ -119,7 +119,8 @@ def test_the_table_gives_the_config_its_sections_and_each_command_its_rows():
     assert names(load_config(None, ["zenoh.enabled=false"]), "run", record="") == ["recording"]
     # A replay shown nowhere publishes over zenoh, whatever [zenoh] says; shown in Foxglove, only if told to.
     assert names(load_config(None, ["zenoh.enabled=false"]), "replay") == ["zenoh"]
-    assert names(every_sink_enabled("zenoh.enabled=false"), "replay") == ["foxglove"]
+    assert names(every_sink_enabled("zenoh.enabled=false"), "replay") == ["foxglove", "ros2"]
+    assert names(load_config(None, ["zenoh.enabled=false", "ros2.enabled=true"]), "replay") == ["ros2"]
     with pytest.raises(ValueError, match="no ring"):
         dataclasses.replace(sinks.SINKS["recording"], commands=frozenset(sinks.COMMANDS))
 
@@ -156,9 +157,11 @@ def test_a_run_makes_feeds_and_reports_its_sinks_as_the_table_says(tmp_path, mon
     chosen = cli._Sinks(config, argparse.Namespace(command="run", record=str(tmp_path / "r.mcap")))
     to = Attachments()
     chosen.attach("server", to=to)
-    assert [(how, interval) for how, _, interval in to.handed] == [("fed", None), ("fed", 1 / 50), ("service", None)]
-    zenoh, view, recorder = (sink for _, sink, _ in to.handed)
-    assert zenoh.host == "server" and zenoh.zc == config.zenoh and zenoh.replay is False and view.fc == config.foxglove
+    assert [(how, interval) for how, _, interval in to.handed] == [("fed", None), ("fed", 1 / 50), ("fed", None), ("service", None)]
+    zenoh, view, ros2, recorder = (sink for _, sink, _ in to.handed)
+    # Beside a ROS 2 node, the server's own session joins the router it would have listened on.
+    assert zenoh.host == "server" and zenoh.zc == sinks.beside_ros2(config) and zenoh.zc.listen == () and zenoh.replay is False
+    assert view.fc == config.foxglove and ros2.rc == config.ros2 and ros2.replay is False
     assert recorder.path == tmp_path / "r.mcap"
     assert capsys.readouterr().out == "foxglove view on ws://127.0.0.1:8800\n"
     assert chosen.report() == {"recording": {"path": str(tmp_path / "r.mcap"), "ticks": 0, "bytes": 0}}

@@ -290,7 +290,7 @@ def test_the_stats_topic_sums_up_the_ticks_it_saw_since_it_last_spoke():
     bridge.pubs = {"stats": type("Pub", (), {"put": staticmethod(sent.append)})}
     bridge.server = type("Host", (), {"period_ns": 1_000_000, "dropped_records": 7})
     bridge.feeder, bridge.flags, bridge._window = None, 0, []
-    bridge.endpoints = type("Endpoints", (), {"rejected": 2})
+    bridge.endpoints = type("Endpoints", (), {"refusals": type("Refusals", (), {"count": 2})})
     cuts = np.cumsum(rng.integers(1, 4, 200))
     for batch in np.split(rows, cuts[cuts < 200]):
         bridge._window.append((batch["t_ns"], batch["period_error_ns"], batch["flags"], batch["force"]))

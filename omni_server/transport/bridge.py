@@ -138,6 +138,6 @@ class ZenohBridge:
             "transport_dropped": int(self.feeder.missed) if self.feeder else 0,
             "faults": faults.describe(int(np.bitwise_or.reduce(flags))),
             "max_force_n": float(np.sqrt(np.einsum("ij,ij->i", force, force).max())),
-            "rejected_commands": self.endpoints.rejected,
+            "rejected_commands": self.endpoints.refusals.count,
             "replay": bool(self.flags),
         }))  # fmt: skip

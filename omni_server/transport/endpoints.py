@@ -6,29 +6,23 @@ every payload is bounded (wire.MAX_BYTES) before anything copies or parses it.
 
 from __future__ import annotations
 
-import logging
 import math
-import time
 
 from .. import commands
-from ..config import clipped, shown
-from ..errors import OmniError, describe
-from ..notes import MAX_TEXT, Throttle
+from ..config import shown
 from ..rendering.safety import SP
 from . import wire
 from .host import BridgeHost
-
-log = logging.getLogger("omni_server.transport")
+from .refusals import Refusals
 
 
 class Endpoints:
     """The endpoints of ``server`` on ``session`` under ``key`` (session.keys); ``flags``: the
-    wire flags of every answer (wire.FLAG_REPLAY for a replay). ``rejected`` counts refusals."""
+    wire flags of every answer (wire.FLAG_REPLAY for a replay); ``refusals`` counts what they refused."""
 
     def __init__(self, session, server: BridgeHost, key: dict, flags: int):
         self.session, self.server, self.key, self.flags = session, server, key, flags
-        self.rejected = 0
-        self._log_throttle = Throttle(1.0)  # refusals reach stderr at most once a second
+        self.refusals = Refusals(server)
         self.loads = commands.SceneLoads(server.load_scene_text)
         self._declared = []
 
@@ -80,7 +74,7 @@ class Endpoints:
         if error is None:
             query.reply(query.key_expr, wire.to_json({"ok": True, **result}))
         else:
-            query.reply_err(wire.to_json({"ok": False, "error": self._refusal(str(query.key_expr), error)}))
+            query.reply_err(wire.to_json({"ok": False, "error": self.refusals.refuse(str(query.key_expr), error)}))
         query.drop()  # finalise now, so the client's get ends without waiting for its timeout
 
     def _quiet(self, payload, command) -> None:
@@ -88,22 +82,7 @@ class Endpoints:
         try:
             command(payload)
         except Exception as e:
-            self._refusal("a put", e)
-
-    def _refusal(self, what: str, e: Exception) -> str:
-        """The reason ``e`` refused a command (``what``), cut short, as its client is told it.
-        It is counted, noted for the recording and logged, at most once a second (a flood of bad
-        commands must not flood stderr, or block on it)."""
-        if isinstance(e, (wire.WireError, OmniError)):
-            reason, level, line = str(e), "warning", f"refused {what}: {e}"
-        else:  # a bug in a command: answered and logged, never a traceback
-            reason = f"internal error: {type(e).__name__}: {describe(e)}"
-            level, line = "error", f"failed {what}: {reason}"
-        self.rejected += 1
-        self.server.note("refused", level, line)
-        if (shown_line := self._log_throttle.text(time.monotonic_ns(), "refused", clipped(line, MAX_TEXT))) is not None:
-            getattr(log, level)(shown_line)
-        return clipped(reason, MAX_TEXT)
+            self.refusals.refuse("a put", e)
 
     def _payload(self, payload, name: str) -> bytes:
         """The payload of command ``name`` as bytes, once remote control is known to be allowed

@@ -129,13 +129,19 @@ def decode_force(payload: bytes, max_force: float, max_ttl: float) -> tuple[np.n
         body = decode_json(payload, "force_feedback")
         check_fields(body, {"version", "force", "ttl"}, {"force"})
         force, ttl = np.array(vector(body["force"], "force"), dtype=float), number(body.get("ttl", max_ttl), "ttl")
+    checked_force(force, max_force)
+    if not 0.0 < ttl <= max_ttl:
+        raise WireError(f"ttl must be in (0, {max_ttl}] s, got {ttl}")
+    return force, ttl
+
+
+def checked_force(force: np.ndarray, max_force: float) -> np.ndarray:
+    """A remote force (3,) N: finite, and no larger than the limit in force (N)."""
     if not np.all(np.isfinite(force)):
         raise WireError("force must be finite")
     if np.linalg.norm(force) > max_force:
         raise WireError(f"|force| = {np.linalg.norm(force):.4g} N exceeds the device limit {max_force} N")
-    if not 0.0 < ttl <= max_ttl:
-        raise WireError(f"ttl must be in (0, {max_ttl}] s, got {ttl}")
-    return force, ttl
+    return force
 
 
 # --- JSON ------------------------------------------------------------------------------------
