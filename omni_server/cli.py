@@ -547,7 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--load", action="store_true", help="servo, zenoh: also run beside two busy processes, and beside a memory- and IO-heavy one")
     be.add_argument("--driver", choices=drivers.names(), default="sim",
                     help="servo: 'openhaptics' times the real device's own scheduler instead")  # fmt: skip
-    be.add_argument("--seconds", type=SECONDS, help="soak: how long to run after the warm-up (default 120)")
+    be.add_argument("--seconds", type=SECONDS, help="soak: how long to run after the warm-up (default 120); ros2: each block (default 10)")
     be.add_argument("--record", action="store_true", help="soak: record to a temporary file meanwhile")
     be.set_defaults(handler=_cmd_bench)
 

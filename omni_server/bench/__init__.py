@@ -17,6 +17,7 @@ BENCHMARKS = {
     "kinematics": "omni_server.bench.kinematics",
     "recording": "omni_server.bench.recording",
     "rendering": "omni_server.bench.rendering",
+    "ros2": "omni_server.bench.ros2",
     "servo": "omni_server.bench.servo",
     "soak": "omni_server.bench.soak",
     "view": "omni_server.bench.view",

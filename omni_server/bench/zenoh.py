@@ -47,7 +47,20 @@ from ..transport import wire
 from ..transport.bridge import ZenohBridge
 from .servo import LOADS, STARTUP_S, load, timing
 
-SUBSCRIBER = textwrap.dedent(
+#: The end of a subscriber script: wait until 3 s pass without a message, once the first has come.
+UNTIL_QUIET = textwrap.dedent(
+    """
+    def until_quiet(got):
+        seen = -1
+        while True:
+            time.sleep(3.0)
+            if len(got) == seen and seen > 0:
+                return
+            seen = len(got)
+    """
+)
+
+SUBSCRIBER = UNTIL_QUIET + textwrap.dedent(
     """
     import os, struct, sys, time, numpy as np, zenoh
     os.sched_setaffinity(0, {int(c) for c in sys.argv[3].split(",")})  # before zenoh makes its threads
@@ -63,12 +76,7 @@ SUBSCRIBER = textwrap.dedent(
     with zenoh.open(session_config(zc, listen=False)) as session:
         subs = [session.declare_subscriber(keys(zc)[topic], arrival(into)) for topic, into in (("state", got), ("joint_states", joints))]
         print("ready", flush=True)
-        seen = -1
-        while True:  # until 3 s without a message after the first
-            time.sleep(3.0)
-            if len(got) == seen and seen > 0:
-                break
-            seen = len(got)
+        until_quiet(got)
     a, j = (np.array(x, dtype=np.int64).reshape(-1, 3) for x in (got, joints))
     np.savez(sys.argv[2], ticks=a[:, 1], latency_ns=a[:, 0] - a[:, 2], joint_ticks=j[:, 1], joint_latency_ns=j[:, 0] - j[:, 2])
     """

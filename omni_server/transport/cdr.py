@@ -17,7 +17,7 @@ import struct
 import numpy as np
 from numba import njit
 
-from ..servo.record import TICK, TICK_DTYPE, WORDS, T
+from ..servo.record import TICK, TICK_DTYPE, T
 
 HEADER = b"\x00\x01\x00\x00"  # CDR, little-endian
 
@@ -38,7 +38,7 @@ def _put_u32(out, i, at, value):
 
 @njit(cache=True, nogil=True)
 def _word(rec, i, src):
-    """Word ``src`` of record ``i`` (rec: (n, WORDS*8) uint8) as an unsigned 64-bit integer."""
+    """Word ``src`` of record ``i`` (rec: (n, record bytes) uint8) as an unsigned 64-bit integer."""
     v = np.uint64(0)
     for k in range(8):
         v |= np.uint64(rec[i, 8 * src + k]) << np.uint64(8 * k)
@@ -52,12 +52,15 @@ def _finite(bits):
 
 
 @njit(cache=True, nogil=True)
-def fill(template, plan, rec, wall_ns, out):
+def fill(template, plan, records, wall_ns):
     """Messages from records: ``template`` (size,) uint8 the constant bytes, ``plan`` (k, 4) int64
-    rows (kind, byte, word, words), ``rec`` (n, WORDS*8) uint8 the bytes of n tick records,
-    ``wall_ns`` (n,) their wall-clock times (ns since the epoch); ``out`` (n, size) uint8 gets the
-    messages."""
-    for i in range(out.shape[0]):
+    rows (kind, byte, word, words), ``records`` (n,) tick records (servo/record.py TICK_DTYPE,
+    contiguous), ``wall_ns`` (n,) their wall-clock times (ns since the epoch). Returns (n, size)
+    uint8, the messages."""
+    n = records.shape[0]
+    rec = records.view(np.uint8).reshape((n, records.itemsize))  # here: a view made in Python costs 1.4 us
+    out = np.empty((n, template.shape[0]), dtype=np.uint8)
+    for i in range(n):
         out[i, :] = template
         for r in range(plan.shape[0]):
             kind, at, src, words = plan[r, 0], plan[r, 1], plan[r, 2], plan[r, 3]
@@ -78,6 +81,7 @@ def fill(template, plan, rec, wall_ns, out):
                 buttons = _word(rec, i, src)
                 _put_u32(out, i, at, buttons & np.uint64(1))
                 _put_u32(out, i, at + 4, (buttons >> np.uint64(1)) & np.uint64(1))
+    return out
 
 
 class Template:
@@ -172,9 +176,7 @@ class Messages:
         """(n, size) uint8: each record's messages side by side (records of TICK_DTYPE)."""
         if (records.dtype is not TICK_DTYPE and records.dtype != TICK_DTYPE) or not records.flags.c_contiguous:
             records = np.ascontiguousarray(records, dtype=TICK_DTYPE)
-        out = np.empty((len(records), self.size), dtype=np.uint8)
-        fill(self._template, self._plan, records.view(np.uint8).reshape(len(records), 8 * WORDS), wall_ns, out)
-        return out
+        return fill(self._template, self._plan, records, wall_ns)
 
     def payloads(self, records: np.ndarray, wall_ns: np.ndarray) -> dict[str, list[bytes]]:
         """By name, each record's message as bytes."""
