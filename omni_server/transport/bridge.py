@@ -42,6 +42,16 @@ def open_bridge(server, zc: ZenohConfig, *, replay: bool = False) -> "ZenohBridg
         raise ConfigError("config", key, f"zenoh could not open a session: {zenoh_reason(e)}") from None
 
 
+def changed_at(values: np.ndarray, last: int | None) -> np.ndarray:
+    """Where ``values`` differ from the value before (``last`` before the first; None: the first
+    is a change). Found with numpy, as changes are rare."""
+    if last is not None and values.min() == last == values.max():
+        return np.zeros(0, dtype=np.int64)  # the common case, without building arrays
+    prev = np.concatenate([[values[0] if last is None else last], values[:-1]])
+    changed = np.flatnonzero(values != prev)
+    return np.concatenate([[0], changed]) if last is None else changed
+
+
 class ZenohBridge:
     """Publishes the ticks of ``server`` (a ``Server``, or a replay) and serves its commands."""
 
@@ -99,14 +109,7 @@ class ZenohBridge:
     def _changes(self, batch: np.ndarray) -> None:
         """Publish button and contact changes (found with numpy; they are rare)."""
         for field, last, topic in (("buttons", self._last_buttons, "button"), ("object", self._last_object, "contact")):
-            values = batch[field]
-            if last is not None and values.min() == last == values.max():
-                continue  # the common case, without building arrays
-            prev = np.concatenate([[values[0] if last is None else last], values[:-1]])
-            changed = np.flatnonzero(values != prev)
-            if last is None:
-                changed = np.concatenate([[0], changed])
-            for i in changed:
+            for i in changed_at(batch[field], last):
                 self.pubs[topic].put(wire.to_json(self._change_message(topic, batch[i])))
         self._last_buttons, self._last_object = int(batch["buttons"][-1]), int(batch["object"][-1])
 

@@ -30,6 +30,7 @@ from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 from ..config import ConfigError, Ros2Config
 from ..rendering.safety import SP
 from . import rmw, wire
+from .bridge import changed_at
 from .cdr import Messages
 from .refusals import Refusals
 from .ros2_messages import OMNI_MSGS, TYPES, Frames, templates
@@ -79,7 +80,7 @@ class Ros2Node:
     component = "ros2"
 
     def __init__(self, host, rc: Ros2Config, *, replay: bool = False):
-        self.host, self.rc, self.replay = host, rc, replay
+        self.host, self.rc = host, rc
         self.feeder = None  # the server's Feeder sets itself here
         domain = domain_id(rc)
         try:
@@ -93,9 +94,11 @@ class Ros2Node:
         namespace = rc.namespace or f"/{host.config.zenoh.device}"
         self.node = rmw.Node(domain, str(self.session.info.zid()), namespace, rc.node)
         self.store = typestore()
-        self.messages = Messages({name: t for name, t in templates(Frames(namespace)).items() if name in EVERY_TICK})
-        one = templates(Frames(namespace))
-        self.tf, self.button = Messages({"tf": one["tf"]}), Messages({"button": one["button"]})
+        self.frames = Frames(namespace)
+        made = templates(self.frames)
+        self.messages = Messages({name: made[name] for name in EVERY_TICK})
+        self.tf, self.button = Messages({"tf": made["tf"]}), Messages({"button": made["button"]})
+        self._slices = [(name, *self.messages.slices[name]) for name in EVERY_TICK]
         self.refusals = Refusals(host)
         self.endpoints: dict[str, dict] = {}
         for i, name in enumerate(TYPES, start=1):
@@ -148,23 +151,19 @@ class Ros2Node:
     def __call__(self, batch: np.ndarray) -> None:
         wall = batch["t_ns"] + self.host.clock_offset_ns
         rows = self.messages.rows(batch, wall)
-        slices = [(name, *self.messages.slices[name]) for name in EVERY_TICK]
         for i in range(len(batch)):
             raw, t = rows[i].tobytes(), int(wall[i])
-            for name, a, b in slices:
+            for name, a, b in self._slices:
                 self._put(name, raw[a:b], t)
         self._changes(batch, wall)
 
     def _changes(self, batch: np.ndarray, wall: np.ndarray) -> None:
         """The buttons when they change, and /tf at its rate."""
-        buttons = batch["buttons"]
-        last = self._last_buttons
-        if last is None or buttons.min() != last or buttons.max() != last:
-            prev = np.concatenate([[-1 if last is None else last], buttons[:-1]])
-            changed = np.flatnonzero(buttons != prev)
+        changed = changed_at(batch["buttons"], self._last_buttons)
+        if len(changed):
             for i, raw in zip(changed, self.button.rows(batch[changed], wall[changed])):
                 self._put("button", raw.tobytes(), int(wall[i]))
-        self._last_buttons = int(buttons[-1])
+        self._last_buttons = int(batch["buttons"][-1])
         due = np.flatnonzero(wall >= self._next_tf_ns)
         if len(due):
             i = due[-1]
@@ -192,8 +191,8 @@ class Ros2Node:
             raise wire.WireError(f"not a {typename} in CDR ({type(e).__name__})") from None
         if name == "force_feedback":
             frame = msg.header.frame_id
-            if frame not in ("", Frames(self.node.namespace).base):
-                raise wire.WireError(f"a force is taken in the base frame {Frames(self.node.namespace).base!r} only, got {frame!r}")
+            if frame not in ("", self.frames.base):
+                raise wire.WireError(f"a force is taken in the base frame {self.frames.base!r} only, got {frame!r}")
             vector = msg.wrench.force
         else:
             vector = msg.force
