@@ -129,13 +129,12 @@ class SceneLoads:
                 load = self._current = self._waiting.popleft()
             try:
                 self._check(load)
-                scene = self._load(load.text, load.source, lambda: self._check(load))
+                outcome = {"result": {"scene": self._load(load.text, load.source, lambda: self._check(load)).summary()}}
             except Exception as e:  # the client's answer; this thread goes on to the next load
-                load.settle(error=e)
-            else:
-                load.settle({"scene": scene.summary()})
-            with self._cond:
+                outcome = {"error": e}
+            with self._cond:  # the slot is free before the answer goes: a client told may load again at once
                 self._current = None
+            load.settle(**outcome)
 
 
 class ServerCommands:

@@ -267,6 +267,7 @@ QUEUE = """
         report(given_up=str(e))
     time.sleep(1.5 * slow_s + 1.0)  # time enough for it, were it carried out
     report(after_giving_up=c.info(timeout=20.0)["scene"]["name"])
+    c.load_scene(quick.decode(), timeout=120.0)  # answered once every earlier load has left the queue
     gets = [c.session.get(key, payload=slow, timeout=120.0) for _ in range(8)]
     report(sent=True)
     report(queued=[[answer(r) for r in g] for g in gets])

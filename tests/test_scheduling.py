@@ -3,6 +3,7 @@ one line where it is not, and no other thread of the process runs on the servo's
 measured by ``omni-server bench servo --load``, never asserted here."""
 
 import ctypes
+import mmap
 import os
 import resource
 import subprocess
@@ -203,15 +204,24 @@ def test_a_real_time_loop_without_a_cpu_of_its_own_spins_briefly_and_a_busy_loop
 
 
 def test_the_ring_is_resident_before_the_first_tick():
-    def resident_bytes():
-        return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
+    # Counted by mincore(2), page by page: /proc/self/statm's resident count is a per-CPU
+    # approximation that lagged a 23 MB fault-in entirely on a many-CPU CI machine.
     from omni_server.servo.shared import Ring
 
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_char_p]
+
+    def resident_pages(array):
+        pages = -(-array.nbytes // mmap.PAGESIZE)
+        vec = ctypes.create_string_buffer(pages)
+        assert libc.mincore(array.ctypes.data, array.nbytes, vec) == 0, os.strerror(ctypes.get_errno())
+        return sum(b & 1 for b in vec.raw), pages
+
     ring = Ring(1 << 16)
-    before = resident_bytes()
+    before, pages = resident_pages(ring.i8)
     ring.prefault()
-    assert resident_bytes() - before >= 0.9 * ring.i8.nbytes
+    after, _ = resident_pages(ring.i8)
+    assert before < 0.1 * pages and after == pages, (before, after, pages)
 
 
 def test_a_device_that_will_not_open_leaves_no_keeper_and_the_caller_where_it_was():
