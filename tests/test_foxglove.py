@@ -1,10 +1,12 @@
 """The live Foxglove view: the real CLI serving, real WebSocket viewers in other processes
 (tests/foxglove_viewer.py), and every message decoded with the schemas the server advertised."""
 
+import base64
 import json
 import pickle
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -18,6 +20,8 @@ from omni_server import kinematics
 from omni_server.client import Client
 from omni_server.recording.reader import read
 from omni_server.servo.record import TICK_DTYPE
+from omni_server.transport.foxglove import _shut, connections
+from omni_server.transport.view_front import ViewFront
 
 from .conftest import ROOT, cli_command, run_cli
 from .test_servo import REMOTE_WALL
@@ -50,10 +54,14 @@ def viewer(port: int, seconds: float, out, *extra) -> subprocess.Popen:
 
 
 def decoded(out) -> tuple[dict, dict[str, list]]:
-    """What a viewer got: (serverInfo, topic -> [(log time, message)]), each message decoded
-    by mcap_ros2 from the schema text the server advertised, nothing of this project's."""
+    """What a viewer got (pickled by tests/foxglove_viewer.py): see ``decode``."""
     with open(out, "rb") as f:
-        got = pickle.load(f)
+        return decode(pickle.load(f))
+
+
+def decode(got: dict) -> tuple[dict, dict[str, list]]:
+    """(serverInfo, topic -> [(log time, message)]) from what a viewer got, each message decoded
+    by mcap_ros2 from the schema text the server advertised, nothing of this project's."""
     factory, decoders = DecoderFactory(), {}
     for cid, c in got["channels"].items():
         assert (c["encoding"], c["schemaEncoding"]) == ("cdr", "ros2msg"), c
@@ -143,16 +151,34 @@ def recording(tmp_path_factory):
     return path
 
 
-def test_a_replay_serves_the_recorded_ticks_to_a_viewer(recording, tmp_path):
+def ws_protocol_viewer(port: int, seconds: float) -> subprocess.Popen:
+    """A viewer on Foxglove's own client library, which offers only ``foxglove.websocket.v1``
+    (tests/node: installed by .ci/run with npm)."""
+    return subprocess.Popen(["node", str(ROOT / "tests" / "node" / "ws_protocol_viewer.cjs"), str(port), str(seconds)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+@pytest.mark.parametrize("client", ["websockets, foxglove.sdk.v1", "@foxglove/ws-protocol, foxglove.websocket.v1"])
+def test_a_replay_serves_the_recorded_ticks_to_a_viewer_of_either_protocol_name(recording, tmp_path, client):
+    # The SDK answered a client offering only the older name with HTTP 400: Foxglove's own
+    # @foxglove/ws-protocol client, older Foxglove and Lichtblick releases.
     proc, view = serving("replay", recording, "--set", "zenoh.enabled=false")
     try:
-        seeing = viewer(view, 60, tmp_path / "seen.pkl")
+        seeing = viewer(view, 60, tmp_path / "seen.pkl") if client.startswith("websockets") else ws_protocol_viewer(view, 60)
         out, err = proc.communicate(timeout=120)
-        assert seeing.wait(30) == 0, seeing.stderr.read()
+        seen, problems = seeing.communicate(timeout=30)
+        assert seeing.returncode == 0, problems
     finally:
         proc.kill()
     assert proc.returncode == 0 and json.loads(out.strip().splitlines()[-1])["published"] > 0, err
-    _, topics = decoded(tmp_path / "seen.pkl")
+    if client.startswith("websockets"):
+        _, topics = decoded(tmp_path / "seen.pkl")
+    else:
+        got = json.loads(seen)
+        assert got["subprotocol"] == got["offered"] == "foxglove.websocket.v1" and got["errors"] == [], got["errors"]
+        got["messages"] = [(int(c), int(t), base64.b64decode(p)) for c, t, p in got["messages"]]
+        got["channels"] = {int(c): v for c, v in got["channels"].items()}
+        _, topics = decode(got)
     recorded = read(recording)[0]
     got = records_of(topics["/omni0/ticks"])
     assert len(got) > 100 and set(np.diff(got["tick"])) == {4}
@@ -162,7 +188,7 @@ def test_a_replay_serves_the_recorded_ticks_to_a_viewer(recording, tmp_path):
 
 
 def test_a_port_in_use_is_one_line_with_the_config_code():
-    with __import__("socket").socket() as s:
+    with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         r = run_cli("run", "--duration", "1", "--foxglove", str(s.getsockname()[1]), "--set", "zenoh.enabled=false")
@@ -196,3 +222,49 @@ def test_a_client_flooding_bad_frames_neither_floods_stderr_nor_stops_the_run():
     said = [line for line in err.splitlines() if "unknown channel" in line]
     assert 1 <= len(said) <= 3, said  # the SDK's line for each of 3,000 bad frames, once a second
     assert said[0].startswith("omni-server: warning: foxglove view: ")
+
+
+def upgrade_answer(port: int, offer: str | None) -> bytes:
+    """The HTTP head the view answers an upgrade request offering ``offer`` with (None: no header)."""
+    protocol = f"Sec-WebSocket-Protocol: {offer}\r\n" if offer is not None else ""
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n" + protocol.encode() + b"\r\n")  # fmt: skip
+        head = b""
+        while b"\r\n\r\n" not in head and (chunk := s.recv(4096)):
+            head += chunk
+    return head.split(b"\r\n\r\n")[0]
+
+
+def test_the_view_front_names_the_old_protocol_back_to_a_client_that_offers_only_it_and_passes_the_rest_as_asked():
+    import foxglove
+
+    sdk = foxglove.start_server(name="t", host="127.0.0.1", port=0, context=foxglove.Context())
+    front = ViewFront("127.0.0.1", 0)
+    front.start(sdk.port)
+    try:
+        def chosen(offer):
+            head = upgrade_answer(front.port, offer)
+            status = head.split(b"\r\n")[0].decode()
+            named = re.search(rb"(?im)^sec-websocket-protocol:\s*([^\r\n]*)", head)
+            return status.split(" ")[1], named and named.group(1).decode()
+
+        assert chosen("foxglove.websocket.v1") == ("101", "foxglove.websocket.v1")
+        assert chosen("chat, foxglove.websocket.v1") == ("101", "foxglove.websocket.v1")
+        assert chosen("foxglove.sdk.v1") == ("101", "foxglove.sdk.v1")
+        assert chosen("foxglove.websocket.v1, foxglove.sdk.v1") == ("101", "foxglove.sdk.v1"), "the new name when both are offered"
+        assert chosen("chat")[0] == chosen(None)[0] == "400", "what the SDK refuses is refused"
+
+        # A connection that sends nothing is ended at once when the SDK's side is shut: the Gate's
+        # way out for one past handshake_timeout_s or max_clients.
+        with socket.create_connection(("127.0.0.1", front.port)) as idle:
+            time.sleep(0.2)
+            (inner,) = connections(sdk.port)
+            since = time.monotonic()
+            _shut(inner)
+            assert idle.recv(1) == b"" and time.monotonic() - since < 0.5
+    finally:
+        front.close()
+        sdk.stop()
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", front.port), timeout=1.0)

@@ -177,7 +177,8 @@ def test_the_view_bounds_its_connections_and_a_new_viewer_still_gets_data(tmp_pa
     assert len(topics["/omni0/ticks"]) > 100
     # Past max_clients, those longest without data go: the first idle viewers, then the earliest of the rest.
     assert all(idle_ended) and sum(ended) == len(more) - FOX.max_clients, (idle_ended, ended)
-    assert held <= FOX.max_clients + 2, f"the view holds {held} descriptors more"
+    # Three a viewer: the front's two (the viewer's, its own to the SDK) and the SDK's.
+    assert held <= 3 * FOX.max_clients + 2, f"the view holds {held} descriptors more"
     assert f"the Foxglove view closed a connection: no handshake in {FOX.handshake_timeout_s:g} s" in err, err
 
 
@@ -190,7 +191,8 @@ def test_a_viewer_that_stops_reading_is_dropped_and_one_that_reads_is_not(tmp_pa
         with handshaken(view, rcvbuf=4096) as stalled:  # its window closes at once
             send_text(stalled, {"op": "subscribe", "subscriptions": [{"id": c, "channelId": c} for c in channel_ids(stalled).values()]})
             seeing = viewer(view, 6, tmp_path / "seen.pkl")
-            time.sleep(STALL_S + 3 * SWEEP_S + 1)
+            # The front's buffers first, ~160 kB, a second of this stream (view_front.RELAY_BYTES).
+            time.sleep(STALL_S + 3 * SWEEP_S + 2)
             assert closed_by_server([stalled], 10.0) == [True], "the server still sends to it"
         assert seeing.wait(60) == 0, seeing.stderr.read()
         out, err = stopped(proc)  # checked: no need to wait for its --duration

@@ -5,6 +5,8 @@ process timing the state (as ``bench zenoh``):
 - ``none``: no view;
 - ``served``: the view, and nobody watching;
 - ``viewer``: the view, with a Foxglove viewer in another process subscribed to every channel;
+- ``direct``: the same viewer on the SDK's own port, past the view's front (transport/view_front.py),
+  as every viewer was before the front;
 - ``stuck``: the same, plus a second viewer that subscribes to everything and never reads.
 
 For each: the servo's timing, the state's latency at the zenoh subscriber, and what the reading
@@ -73,7 +75,7 @@ VIEWER = textwrap.dedent(
     """
 )
 
-KINDS = ("none", "served", "viewer", "stuck")
+KINDS = ("none", "served", "viewer", "direct", "stuck")
 
 CHURN = textwrap.dedent(
     """
@@ -114,8 +116,8 @@ def _block(config: Config, kind: str, seconds: float, tmp: Path) -> tuple[np.nda
     sub = _subscriber(endpoint, tmp / "state.npz", cpus)
     try:
         server.start(duration_s=seconds)
-        if kind in ("viewer", "stuck"):  # once the view is up (started with the server)
-            viewers = [_viewer(view.port, tmp / "viewer.json", cpus, stuck=False)]
+        if kind in ("viewer", "direct", "stuck"):  # once the view is up (started with the server)
+            viewers = [_viewer(view.server.port if kind == "direct" else view.port, tmp / "viewer.json", cpus, stuck=False)]
             if kind == "stuck":
                 viewers.append(_viewer(view.port, tmp / "stuck.json", cpus, stuck=True))
         server.wait(seconds + 30)
@@ -173,7 +175,7 @@ def run(config: Config, args) -> dict:
     result = {}
     for kind, a in acc.items():
         r = {"servo": timing(np.concatenate(a["errors"]), period), "state_latency_us": percentiles_us(np.concatenate(a["latency"]))}
-        if kind in ("viewer", "stuck"):
+        if kind in ("viewer", "direct", "stuck"):
             seen = a["seen"]
             topics = sorted({t for s in seen for t in s["per_s"]})
             r["viewer_messages_per_s"] = {t: float(np.median([s["per_s"].get(t, 0.0) for s in seen])) for t in topics}
@@ -181,12 +183,14 @@ def run(config: Config, args) -> dict:
                                            for q, p in (("p50", 50), ("p99", 99))}  # fmt: skip
         result[kind] = r
     none = result["none"]
-    for kind in ("served", "viewer", "stuck"):
+    for kind in ("served", "viewer", "direct", "stuck"):
         result[kind]["ratios_to_none"] = {
             "servo_p99": result[kind]["servo"]["period_error_us"]["p99"] / max(none["servo"]["period_error_us"]["p99"], 1e-3),
             "state_latency_p50": result[kind]["state_latency_us"]["p50"] / none["state_latency_us"]["p50"],
             "state_latency_p99": result[kind]["state_latency_us"]["p99"] / none["state_latency_us"]["p99"],
         }
+    front, direct = result["viewer"]["viewer_tick_latency_ms"], result["direct"]["viewer_tick_latency_ms"]
+    result["viewer"]["tick_latency_through_the_front_vs_direct"] = {q: front[q] / max(direct[q], 1e-6) for q in front}
     result["blocks"] = {"rounds": rounds, "seconds": seconds, "order": list(KINDS)}
     with tempfile.TemporaryDirectory() as tmp:
         result["churn"] = _churn(config, Path(tmp))

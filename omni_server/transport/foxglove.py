@@ -38,6 +38,7 @@ from ..recording import ticks
 from ..recording.display import VIEWS, Display, channels
 from ..servo.clock import python_monotonic_ns
 from .host import BridgeHost
+from .view_front import ViewFront
 
 log = logging.getLogger("omni_server.transport")
 
@@ -208,13 +209,19 @@ class FoxgloveView:
             log.warning("the Foxglove view listens on %s: anyone who reaches it watches the device", fc.host)
         _quiet_sdk()
         self.context = foxglove.Context()
+        try:  # the front takes the view's port; the SDK serves it from a loopback port of its own
+            self.front = ViewFront(fc.host, fc.port)
+        except OSError as e:
+            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view on {fc.host}:{fc.port}: {describe(e)}") from None
         try:
-            self.server = foxglove.start_server(name=f"omni_server {device}", host=fc.host, port=fc.port, context=self.context,
+            self.server = foxglove.start_server(name=f"omni_server {device}", host="127.0.0.1", port=0, context=self.context,
                                                 server_listener=SceneLatch(self))  # fmt: skip
         except Exception as e:  # the SDK raises RuntimeError with the OS's reason
-            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view on {fc.host}:{fc.port}: {describe(e)}") from None
-        self.port = self.server.port
-        self.gate = Gate(self.port, fc)
+            self.front.close()
+            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view: {describe(e)}") from None
+        self.front.start(self.server.port)
+        self.port = self.front.port
+        self.gate = Gate(self.server.port, fc)
         self.channels = {channel: foxglove.Channel(topic, message_encoding=ticks.MESSAGE_ENCODING, context=self.context,
                                                    schema=foxglove.Schema(name=typename, encoding=ticks.SCHEMA_ENCODING, data=definition))
                          for channel, (topic, typename, definition) in channels(device).items()}  # fmt: skip
@@ -238,9 +245,10 @@ class FoxgloveView:
         stopping.start()
         stopping.join(STOP_GRACE_S)
         while stopping.is_alive():
-            for c in connections(self.port):
+            for c in connections(self.server.port):
                 _shut(c)
             stopping.join(SWEEP_S / 5)
+        self.front.close()
 
     # -- publishing (on the Feeder's thread) ---------------------------------------------------
 
