@@ -216,6 +216,9 @@ def test_a_connection_without_a_handshake_does_not_hold_the_run_at_its_end():
     finally:
         proc.kill()
     assert proc.returncode == 0, err
+    # Ended by the view, not left behind: reading the SDK's port while its stop ran raised
+    # "Already mutably borrowed".
+    assert "warnings" not in json.loads(out.split("loop stats: ")[1].splitlines()[0]), out
 
 
 # --- zenoh -----------------------------------------------------------------------------------

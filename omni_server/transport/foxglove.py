@@ -219,9 +219,12 @@ class FoxgloveView:
         except Exception as e:  # the SDK raises RuntimeError with the OS's reason
             self.front.close()
             raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view: {describe(e)}") from None
-        self.front.start(self.server.port)
+        # Kept as a number: the SDK's server object is borrowed by its stop, and a read of its
+        # port meanwhile raised "Already mutably borrowed".
+        self.sdk_port = self.server.port
+        self.front.start(self.sdk_port)
         self.port = self.front.port
-        self.gate = Gate(self.server.port, fc)
+        self.gate = Gate(self.sdk_port, fc)
         self.channels = {channel: foxglove.Channel(topic, message_encoding=ticks.MESSAGE_ENCODING, context=self.context,
                                                    schema=foxglove.Schema(name=typename, encoding=ticks.SCHEMA_ENCODING, data=definition))
                          for channel, (topic, typename, definition) in channels(device).items()}  # fmt: skip
@@ -245,7 +248,7 @@ class FoxgloveView:
         stopping.start()
         stopping.join(STOP_GRACE_S)
         while stopping.is_alive():
-            for c in connections(self.server.port):
+            for c in connections(self.sdk_port):
                 _shut(c)
             stopping.join(SWEEP_S / 5)
         self.front.close()
