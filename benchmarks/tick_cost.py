@@ -21,13 +21,17 @@ server.feed.refresh()
 args = server._args()
 new = hasattr(L, "LoopArgs")
 if new:
+    # Since several devices share a loop, loop_tick takes the faults imposed from outside too.
+    imposing = L.loop_tick.py_func.__code__.co_argcount == 5
+    tick = njit(lambda args, lc, work, now: L.loop_tick(args, lc, work, now, 0)) if imposing else L.loop_tick
+
     @njit(nogil=True)
     def spin(args, control, n, t0):
         lc = np.zeros(L.N_LOOP_COUNTERS, dtype=np.int64); work = L.scratch()
         L.loop_start(control, lc, t0)
         for i in range(n):
             now = t0 + (i % 500) * 1_000_000
-            L.loop_tick(args, lc, work, now); lc[L.LC.deadline] = now + 1_000_000
+            tick(args, lc, work, now); lc[L.LC.deadline] = now + 1_000_000
         return lc[L.LC.tick]
     control = args.servo.control if hasattr(args, "servo") else args.shared.control
     run = lambda n, t0: spin(args, control, n, t0)

@@ -242,11 +242,59 @@ NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 
 @dataclass(frozen=True)
+class BaseConfig:
+    """``[devices.<name>.base]``: where a device's base frame sits in the scene, so two arms can
+    face each other across one table. The scene's frame is the default device's: Y up, Z toward
+    its user."""
+
+    position: tuple[float, float, float] = setting((0.0, 0.0, 0.0), doc="the base frame's origin in the scene (m)")
+    yaw: float = setting(0.0, ge=-2 * math.pi, le=2 * math.pi, doc="the base frame's turn about the scene's Y axis (rad); pi faces the default device")
+
+    def problems(self) -> list[tuple[str, str]]:
+        if max(abs(v) for v in self.position) > MAX_BASE_M:
+            return [("position", f"must be within {MAX_BASE_M:g} m of the scene's origin, got {list(self.position)}")]
+        return []
+
+
+#: How far from the scene's origin a device's base may sit (m): two arms across a wide table.
+MAX_BASE_M = 2.0
+
+
+@dataclass(frozen=True)
+class DeviceEntry:
+    """``[devices.<name>]``: one device of several, named by its table (the zenoh keys
+    ``omni/<name>/...``, the ROS 2 namespace ``/<name>`` and the recording's topics). Its
+    ``device`` and ``driver`` tables take the keys of ``[device]`` and ``[driver]``, whose values
+    are its defaults."""
+
+    name: str = setting("omni0", doc="the device's name")
+    device: DeviceConfig = field(default_factory=DeviceConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    base: BaseConfig = field(default_factory=BaseConfig)
+    group: str = setting("", doc="devices of one group stop together: a fault that zeroes one's force zeroes all of theirs (empty: a group of its own)")
+
+    def problems(self) -> list[tuple[str, str]]:
+        if not DEVICE_NAME.match(self.name):
+            return [("name", f"a device's name is letters, digits and _, not starting with a digit, got {shown(self.name)}")]
+        if self.group and not DEVICE_NAME.match(self.group):
+            return [("group", f"a group's name is letters, digits and _, not starting with a digit, got {shown(self.group)}")]
+        return []
+
+
+#: A device's name: one zenoh key chunk and one ROS name token.
+DEVICE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,62}$")
+#: The most devices one server runs: one servo tick works them all.
+MAX_DEVICES = 8
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one attribute per TOML table.
 
     A sink's section is the attribute of its name in ``sinks.SINKS`` (``zenoh``, ``recording``,
     ``foxglove``, ``ros2``), of that entry's settings class; a test keeps the two in step.
+    ``devices`` holds the ``[devices.<name>]`` tables, in the file's order; with none, the server
+    owns one device, ``[device]`` and ``[driver]``, named ``zenoh.device`` (``device_entries``).
     """
 
     device: DeviceConfig = field(default_factory=DeviceConfig)
@@ -258,6 +306,11 @@ class Config:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
     ros2: Ros2Config = field(default_factory=Ros2Config)
+    devices: tuple[DeviceEntry, ...] = ()
+
+    def device_entries(self) -> tuple[DeviceEntry, ...]:
+        """Every device this server owns: the ``[devices]`` tables, or the one default device."""
+        return self.devices or (DeviceEntry(self.zenoh.device, self.device, self.driver),)
 
 
 # --- what a user gives: files, TOML text, numbers; and how errors quote it back -----------------
@@ -548,6 +601,9 @@ def _build(cls, table, prefix: str, source_of):
         if dataclasses.is_dataclass(kind):
             values[name] = _build(kind, table.get(name, {}), key, source_of)
             continue
+        if kind == tuple[DeviceEntry, ...]:
+            values[name] = _devices(table, source_of)
+            continue
         if name in table:
             values[name] = _coerce(table[name], kind, f.metadata, key, source_of(key))
         elif name in defaults:
@@ -556,6 +612,54 @@ def _build(cls, table, prefix: str, source_of):
     for name, reason in obj.problems() if hasattr(obj, "problems") else ():
         raise ConfigError(source_of(dotted(name)), dotted(name), reason)
     return obj
+
+
+def _devices(table: dict, source_of) -> tuple[DeviceEntry, ...]:
+    """The ``[devices.<name>]`` tables of the config ``table``, each built over the config's own
+    ``[device]`` and ``[driver]``. A recording keeps them as a list of tables with a ``name``."""
+    given = table.get("devices", {})
+    if isinstance(given, (list, tuple)):  # as dataclasses.asdict wrote them, and JSON kept them
+        if not all(isinstance(t, dict) and isinstance(t.get("name"), str) for t in given):
+            raise ConfigError(source_of("devices"), "devices", "a list of device tables must give each a name")
+        given = {t["name"]: {k: v for k, v in t.items() if k != "name"} for t in given}
+    if not isinstance(given, dict):
+        raise ConfigError(source_of("devices"), "devices", f"must be a table of device tables ([devices.<name>]), got {shown(given)}")
+    if len(given) > MAX_DEVICES:
+        raise ConfigError(source_of("devices"), "devices", f"at most {MAX_DEVICES} devices, got {len(given)}")
+    entries = []
+    for name, own in given.items():
+        key = f"devices.{clipped(str(name))}"
+        if not isinstance(own, dict):
+            raise ConfigError(source_of(key), key, f"must be a table, got {shown(own)}")
+        if "name" in own and not isinstance(table.get("devices"), (list, tuple)):
+            raise ConfigError(source_of(f"{key}.name"), f"{key}.name", "a device is named by its table, [devices.<name>]")
+        merged = {**own, **{part: _merged(table.get(part, {}), own.get(part, {})) for part in ("device", "driver")}}
+        entries.append(_build(DeviceEntry, {"name": name, **merged}, key, source_of))
+    _check_apart(entries, source_of)
+    return tuple(entries)
+
+
+def _merged(under: dict, over: dict) -> dict:
+    """``over`` on top of ``under``, table by table (a device's ``[driver.sim]`` over the config's)."""
+    if not isinstance(under, dict) or not isinstance(over, dict):
+        return over
+    return {**under, **{k: _merged(under.get(k, {}), v) if isinstance(v, dict) else v for k, v in over.items()}}
+
+
+def _check_apart(entries: list[DeviceEntry], source_of) -> None:
+    """Refuse two devices that would be one (one OpenHaptics device opened twice), and devices of
+    two driver kinds: one loop runs them all, and its code is built for one kind."""
+    seen: dict[str, str] = {}
+    for e in entries:
+        if e.driver.kind != entries[0].driver.kind:
+            key = f"devices.{e.name}.driver.kind"
+            raise ConfigError(source_of(key), key, f"{e.driver.kind!r}, but device {entries[0].name!r} is {entries[0].driver.kind!r}: the devices of one server share a driver kind")
+        if e.driver.kind != "openhaptics":
+            continue
+        key = f"devices.{e.name}.driver.openhaptics.device_name"
+        other = seen.setdefault(e.driver.openhaptics.device_name, e.name)
+        if other != e.name:
+            raise ConfigError(source_of(key), key, f"device {other!r} opens {e.driver.openhaptics.device_name!r} already: two devices cannot share one")
 
 
 def _coerce(value, kind, meta, key: str, source: str):

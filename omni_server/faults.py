@@ -39,7 +39,13 @@ MODEL_MISMATCH = 1 << 12
 #: force is the same as on the near objects.
 ALL_OBJECTS = 1 << 13
 
-ZEROING = NONFINITE | VELOCITY_LIMIT | GEOMETRY_EXHAUSTED | GEOMETRY_STALE | DRIVER_ERROR | OVERRUN | EDGE_DEAD
+#: Another device of this one's fault group (``devices.<name>.group``) had a fault that zeroed
+#: its force last tick: a teleoperation pair stops together.
+GROUP = 1 << 14
+
+ZEROING = NONFINITE | VELOCITY_LIMIT | GEOMETRY_EXHAUSTED | GEOMETRY_STALE | DRIVER_ERROR | OVERRUN | EDGE_DEAD | GROUP
+#: What a device's fault passes on to the others of its group: its own faults, not theirs.
+GROUP_SPREAD = ZEROING & ~GROUP
 
 #: bit -> lower-case name, from the single-bit constants above.
 NAMES = {v: k.lower() for k, v in dict(globals()).items() if k.isupper() and isinstance(v, int) and v and not v & (v - 1)}

@@ -23,7 +23,7 @@ from .outcome import component
 from .commands import ServerCommands
 from .config import Config
 from .drivers import driver_class
-from .errors import OmniError, SceneError
+from .errors import ConfigError, OmniError, SceneError
 from .lifecycle import Lifecycle, Step
 from .notes import Notes
 from .scene import SceneLimits, load_scene
@@ -62,6 +62,10 @@ class Server(ServerCommands):
     """
 
     def __init__(self, config: Config, *, config_dir: Path | None = None, scene=None, driver=None, sinks: list[Sink] = ()):
+        if config.devices:
+            # Refused, never dropped: a server that ran [device] instead would feel like the wrong limits.
+            raise ConfigError("config", "devices", f"{len(config.devices)} device table(s): this version serves the one device of [device] "
+                              "and [driver]; one loop for several (servo/loop.py run_rig) is not yet wired to the server")  # fmt: skip
         self.config = config
         self.scene_dir = resolve(config.control.scene_dir, config_dir)  # where remote scenes' meshes may come from
         c = config.servo

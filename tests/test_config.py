@@ -46,7 +46,7 @@ def test_touch_model_brings_its_own_limits(tmp_path):
     "text, key, reason",
     [
         ("[device]\nmax_forse = 2.0\n", "device.max_forse", "unknown key"),
-        ("[devices]\n", "devices", "unknown key"),
+        ("[gadgets]\n", "gadgets", "unknown key"),
         ('[device]\nmax_force = "high"\n', "device.max_force", "must be a number"),
         ("[device]\nmax_force = true\n", "device.max_force", "must be a number"),
         ("[device]\nmax_force = -1.0\n", "device.max_force", "greater than 0"),

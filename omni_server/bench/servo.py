@@ -29,6 +29,7 @@ from ..drivers import scripts
 from ..drivers.sim import SimDriver
 from ..scene import load_scene
 from ..server import REPO, Server
+from ..servo import loop as L
 from ..servo import scheduling
 from ..servo.params import spin_ns
 from ..servo.clock import missed_deadlines, monotonic_ns, next_deadline, wait_until
@@ -232,11 +233,42 @@ def on_device(config: Config, seconds: float) -> dict:
             "driver_error": summary.get("driver_error")}  # fmt: skip
 
 
+def rig_compute(config: Config, scene, devices: int, blocks: int, block_s: float) -> dict:
+    """Compute per tick of one loop ticking ``devices`` devices (servo/loop.py ``run_rig``) on
+    the rock, each tracing it with its own scene thread, against one device: alternated blocks
+    on this thread, unpinned (a figure of cost, not of timing). A tick's compute is the sum of
+    its devices' ``compute_ns``."""
+    start = scripts.start_point(scene, config.device.arm)
+    table, q0 = rock_tour(scene, start, block_s, laps=1), kin.inverse(start, config.device.arm)
+    cfg = replace(config, servo=replace(config.servo, edge_timeout_ms=0.0))
+    compute: dict[int, list] = {1: [], devices: []}
+    for _ in range(blocks):
+        for n in (1, devices):
+            servers = [Server(cfg, scene=scene, driver=SimDriver(cfg.device.arm, table, q0)) for _ in range(n)]
+            for server in servers:
+                server.control.i8[L.CT.max_ticks] = int(block_s * cfg.servo.rate_hz)
+                server.feed.start()
+            try:
+                L.run_rig(tuple(s._args() for s in servers), np.arange(n, dtype=np.int64))
+            finally:
+                for server in servers:
+                    server.feed.stop()
+            ticks = min(int(s.ring.head[0]) for s in servers)
+            compute[n].append(np.sum([s.ring.records["compute_ns"][:ticks] for s in servers], axis=0))
+    one, many = (np.concatenate(compute[k]) / 1e3 for k in (1, devices))
+    per = {k: {"p50": float(np.median(v)), "p99": float(np.percentile(v, 99))} for k, v in (("1", one), (str(devices), many))}
+    return {"compute_us_per_tick": per, "ratio_p50": per[str(devices)]["p50"] / per["1"]["p50"],
+            "ratio_p99": per[str(devices)]["p99"] / per["1"]["p99"], "blocks": {"each": blocks, "seconds": block_s, "order": [1, devices]}}
+
+
 def run(config: Config, args) -> dict:
     quick = os.environ.get("OMNI_BENCH_QUICK") == "1"  # a short smoke run for tests
     if getattr(args, "driver", "sim") == "openhaptics":
         return {"openhaptics": on_device(config, 2.0 if quick else 30.0)}
     scene = load_scene(REPO / "scenes" / "dense_mesh.toml", config.device)
+    if getattr(args, "devices", 1) > 1:
+        return {f"devices_{args.devices}": rig_compute(config, scene, args.devices, 1 if quick else 3, 2.0 if quick else 5.0),
+                "targets": {"ratio_p50_max": 2.2}}  # fmt: skip
     b1, s1, b4, s4 = (1, 2.0, 1, 1.0) if quick else (6, 10.0, 2, 10.0)
     result = {
         "1kHz": compare(config, scene, 1000.0, b1, s1),

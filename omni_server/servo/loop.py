@@ -75,7 +75,7 @@ EXIT_STOP = 2
 #: a re-simulation takes them from the recording). GEOMETRY_STALE is set only in recordings of
 #: versions whose loop waited on the scene thread; their re-simulation obeys it too. ALL_OBJECTS
 #: changes nothing but itself: a re-simulation, which always renders on every object, copies it.
-ENVIRONMENT = faults.GEOMETRY_STALE | faults.EDGE_DEAD | faults.OVERRUN | faults.SHUTDOWN | faults.ALL_OBJECTS
+ENVIRONMENT = faults.GEOMETRY_STALE | faults.EDGE_DEAD | faults.OVERRUN | faults.SHUTDOWN | faults.ALL_OBJECTS | faults.GROUP
 
 #: Loop state carried from tick to tick, and the tick's working vectors.
 LOOP_STATE = Layout("LoopState",
@@ -276,11 +276,12 @@ def loop_start(control, lc, now):
 
 
 @njit(cache=True, nogil=True)
-def loop_tick(args, lc, work, now):
+def loop_tick(args, lc, work, now, imposed):
     """One tick of ``args`` (LoopArgs) started at ``now`` (ns) against the deadline in ``lc``
     (LOOP_COUNTERS; the clock's owner sets the next one): the watchdogs, the freshest geometry
     words and the mesh they name, ``servo_tick``, the record into the ring, the feedback.
-    Returns True once the loop is done (shutdown ramped out)."""
+    ``imposed``: ENVIRONMENT bits from outside the device (faults.GROUP). Returns True once the
+    loop is done (shutdown ramped out)."""
     servo, feedback, geometry, ring = args  # once each, as in servo_tick
     control, ls = servo.control, servo.ls
     c_f8, c_i8 = control
@@ -300,7 +301,7 @@ def loop_tick(args, lc, work, now):
     lc[LC.active] = active
     scene = scene_view(private, arena, every, active)
     meta_i8 = scene.meta.i8
-    env = 0
+    env = imposed
     if c_i8[CT.edge_timeout_ns] > 0 and now - c_i8[CT.edge_heartbeat_ns] > c_i8[CT.edge_timeout_ns]:
         env |= faults.EDGE_DEAD
     if lc[LC.streak] >= c_i8[CT.overrun_streak]:
@@ -340,8 +341,47 @@ def run_loop(args):
     loop_start(control, lc, monotonic_ns(s.ts))
     while True:
         now = wait_until(lc[LC.deadline], control.i8[CT.spin_ns], s.ts)
-        if loop_tick(args, lc, s, now):
+        if loop_tick(args, lc, s, now, 0):
             break
         # One preemption is one late tick; a streak means the loop itself cannot keep up.
         lc[LC.deadline] = next_deadline(lc[LC.deadline], now, control.i8[CT.period_ns])
     return lc[LC.tick]
+
+
+@njit(cache=True, nogil=True)
+def run_rig(rig, groups):
+    """Run ticks of every device of ``rig`` (a tuple of LoopArgs of one type, one per device: one
+    driver kind; numba's literal_unroll over them crashed after ~1,600 ticks) on one clock,
+    as OpenHaptics' scheduler runs every device in one callback: at each deadline, each device's
+    tick in turn, each with its own proxy, force, safety state, ramp and faults. The first
+    device's control words keep the clock (period, spin).
+
+    ``groups`` (n,) int64, each device's fault group: a fault that zeroed one device's force
+    (faults.GROUP_SPREAD) sets faults.GROUP, which zeroes the force too, on the others of its
+    group: in the same tick on those after it in ``rig``, in the next on those before. The loop
+    ends once every device is done; returns the first's ticks."""
+    s, n = scratch(), len(rig)
+    lcs = np.zeros((n, N_LOOP_COUNTERS), dtype=np.int64)
+    spread = np.zeros(n, dtype=np.int64)  # each device's last tick's own zeroing faults
+    done = np.zeros(n, dtype=np.bool_)
+    clock = rig[0].servo.control
+    now = monotonic_ns(s.ts)
+    for i in range(n):
+        loop_start(rig[i].servo.control, lcs[i], now)
+    while True:
+        now = wait_until(lcs[0, LC.deadline], clock.i8[CT.spin_ns], s.ts)
+        for i in range(n):
+            args = rig[i]
+            if not done[i]:
+                imposed = 0
+                for j in range(n):
+                    if j != i and groups[j] == groups[i] and spread[j] != 0:
+                        imposed = faults.GROUP
+                lcs[i, LC.deadline] = lcs[0, LC.deadline]
+                # Each device's tick from its own start: its compute time is its own.
+                done[i] = loop_tick(args, lcs[i], s, now if i == 0 else monotonic_ns(s.ts), imposed)
+                spread[i] = args.servo.control.i8[CT.last_flags] & faults.GROUP_SPREAD
+        if done.all():
+            break
+        lcs[0, LC.deadline] = next_deadline(lcs[0, LC.deadline], now, clock.i8[CT.period_ns])
+    return lcs[0, LC.tick]

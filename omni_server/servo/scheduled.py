@@ -117,7 +117,7 @@ def scheduled_tick(user, stop):
         L.loop_start(control, lc, now)
     if stop != 0:
         control.i8[L.CT.stop] = 1
-    done = L.loop_tick(args, lc, work, now)
+    done = L.loop_tick(args, lc, work, now, 0)
     # The scheduler keeps the time: its next call is due one period after this one.
     lc[L.LC.deadline] = now + control.i8[L.CT.period_ns]
     return 1 if done else 0

@@ -1,0 +1,144 @@
+"""Several devices: the ``[devices.<name>]`` tables, and one servo loop ticking every device
+(servo/loop.py ``run_rig``) with its own proxy, force, safety and faults, and fault groups."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from omni_server import faults
+from omni_server.config import Config, config_from_table, load_config
+from omni_server.drivers.sim import SimDriver
+from omni_server.errors import ConfigError
+from omni_server.server import Server
+from omni_server.servo import loop as L
+
+from .conftest import run_cli
+from .test_servo import wall
+
+TWO = """
+[device]
+max_force = 2.0
+
+[devices.left.base]
+position = [-0.25, 0.0, 0.0]
+yaw = -1.5707963267948966
+
+[devices.left.driver.sim]
+script = "press"
+
+[devices.right]
+group = "pair"
+[devices.right.device]
+max_force = 1.0
+[devices.right.base]
+position = [0.25, 0.0, 0.0]
+"""
+
+
+def test_device_tables_take_the_keys_of_device_and_driver_over_the_configs_own(tmp_path):
+    (tmp_path / "two.toml").write_text(TWO)
+    config = load_config(tmp_path / "two.toml")
+    left, right = config.device_entries()
+    assert (left.name, right.name) == ("left", "right"), "in the file's order"
+    assert (left.device.max_force, right.device.max_force) == (2.0, 1.0), "[device] is each one's default"
+    assert (left.driver.sim.script, right.driver.sim.script) == ("press", "demo")
+    assert left.base.position == (-0.25, 0.0, 0.0) and right.base.yaw == 0.0
+    assert (left.group, right.group) == ("", "pair")
+    # A recording keeps its config as JSON (recording/writer.py): it loads back the same.
+    assert config_from_table(json.loads(json.dumps(dataclasses.asdict(config))), "<recording>") == config
+
+
+def test_a_server_refuses_device_tables_it_cannot_serve_yet_in_one_line(tmp_path):
+    (tmp_path / "two.toml").write_text(TWO)
+    r = run_cli("--config", tmp_path / "two.toml", "run", "--duration", "1", "--set", "zenoh.enabled=false")
+    assert r.returncode == 3 and r.stderr.strip().splitlines() == [
+        "omni-server: error: config: devices: 2 device table(s): this version serves the one device of [device] and [driver]; "
+        "one loop for several (servo/loop.py run_rig) is not yet wired to the server"], r.stderr
+
+
+def test_without_device_tables_the_server_owns_one_device_named_as_before():
+    (only,) = Config().device_entries()
+    assert (only.name, only.device, only.driver) == ("omni0", Config().device, Config().driver)
+    assert load_config(None, ["zenoh.device=bench"]).device_entries()[0].name == "bench"
+
+
+@pytest.mark.parametrize("table, key, reason", [
+    ({"devices": {"2left": {}}}, "devices.2left.name", "letters, digits and _, not starting with a digit, got '2left'"),
+    ({"devices": {"left": {"name": "right"}}}, "devices.left.name", "a device is named by its table"),
+    ({"devices": {"left": {"base": {"position": [0.0, float("inf"), 0.0]}}}}, "devices.left.base.position", "must be finite, got inf"),
+    ({"devices": {"left": {"base": {"position": [3.0, 0.0, 0.0]}}}}, "devices.left.base.position", "within 2 m of the scene's origin"),
+    ({"devices": {"left": {"base": {"yaw": "north"}}}}, "devices.left.base.yaw", "must be a number, got 'north'"),
+    ({"devices": {"left": {"device": {"max_force": 9.0}}}}, "devices.left.device.max_force", "exceeds the PHANTOM Omni's nominal 3.3"),
+    ({"devices": {"left": {"driver": {"kind": "openhaptics"}}, "right": {"driver": {"kind": "openhaptics"}}}},
+     "devices.right.driver.openhaptics.device_name", "device 'left' opens 'Default Device' already"),
+    ({"devices": {"left": {"wheels": 4}}}, "devices.left.wheels", "unknown key"),
+    ({"devices": {"left": {}, "right": {"driver": {"kind": "openhaptics"}}}}, "devices.right.driver.kind",
+     "'openhaptics', but device 'left' is 'sim': the devices of one server share a driver kind"),
+    ({"devices": {"left": {"group": "a-b"}}}, "devices.left.group", "a group's name is letters"),
+    ({"devices": {f"d{i}": {} for i in range(9)}}, "devices", "at most 8 devices, got 9"),
+])  # fmt: skip
+def test_a_bad_device_table_names_the_file_the_device_the_key_and_the_reason(table, key, reason):
+    with pytest.raises(ConfigError) as e:
+        config_from_table(table, "hands.toml")
+    assert str(e.value).startswith(f"hands.toml: {key}: ") and reason in str(e.value), str(e.value)
+
+
+def test_two_openhaptics_devices_by_their_own_names_are_two_devices():
+    config = config_from_table({"devices": {n: {"driver": {"kind": "openhaptics", "openhaptics": {"device_name": n}}} for n in ("left", "right")}}, "f")
+    assert [e.driver.openhaptics.device_name for e in config.device_entries()] == ["left", "right"]
+
+
+# --- one loop, every device ----------------------------------------------------------------------
+
+SECONDS = 3.2
+FAULT_AT = 2300  # the hand presses the wall with its full 1 N by tick 2000
+
+
+def rig(scripts: list[str], groups: list[int], **faults_at):
+    """Devices on one wall, each a sim with its own script, run by ``run_rig`` for SECONDS on this
+    thread; the first gets ``faults_at`` (SimDriver's nan_tick, ...). Returns each one's records."""
+    servers = []
+    for i, script in enumerate(scripts):
+        config = load_config(None, ["zenoh.enabled=false", "servo.edge_timeout_ms=0", f"driver.sim.script={script!r}"])
+        scene = wall(500.0)
+        base = SimDriver.from_config(config, scene)
+        driver = SimDriver(config.device.arm, base.table, base.initial_q(), **(faults_at if i == 0 else {}))
+        server = Server(config, scene=scene, driver=driver)
+        server.feed.refresh()  # the scene's words, as the scene thread would give them
+        server.control.i8[L.CT.max_ticks] = int(SECONDS * 1000)
+        servers.append(server)
+    ticks = L.run_rig(tuple(s._args() for s in servers), np.array(groups, dtype=np.int64))
+    assert ticks > SECONDS * 1000, ticks  # and the ramp out
+    return [s.ring.records[: s.ring.head[0]] for s in servers]
+
+
+def force_n(records) -> np.ndarray:
+    return np.linalg.norm(records["force"], axis=1)
+
+
+def test_one_loop_ticks_every_device_each_with_its_own_force():
+    pressing, idle = rig(["press", "idle"], [0, 1])
+    for records in (pressing, idle):
+        assert np.array_equal(records["tick"], np.arange(len(records))), "every tick of each, in order"
+        assert len(records) >= SECONDS * 1000
+    assert np.array_equal(pressing["t_ns"][: len(idle)] <= idle["t_ns"][: len(pressing)], np.ones(min(len(idle), len(pressing)), bool))
+    assert force_n(pressing[2000:2900]).min() > 0.5, "the pressing device feels the wall"
+    assert force_n(idle).max() == 0.0 and not np.any(idle["flags"] & faults.CONTACT), "the press on one leaves the other at zero"
+
+
+@pytest.mark.parametrize("together", [False, True])
+def test_a_fault_on_one_device_zeroes_its_force_and_its_groups_only(together):
+    first, second = rig(["press", "press"], [0, 0] if together else [0, 1], nan_tick=FAULT_AT)
+    assert first[FAULT_AT]["flags"] & faults.DRIVER_ERROR and force_n(first[FAULT_AT : FAULT_AT + 1]).max() == 0.0
+    assert force_n(second[FAULT_AT - 100 : FAULT_AT]).min() > 0.5
+    if together:
+        # The second ticks after the first in each period: it stops in the same tick.
+        assert second[FAULT_AT]["flags"] & faults.GROUP and force_n(second[FAULT_AT : FAULT_AT + 1]).max() == 0.0
+        assert not np.any(first["flags"] & faults.GROUP), "a GROUP fault is not passed back"
+        recovered = second[FAULT_AT + 700 : FAULT_AT + 800]
+        assert not np.any(recovered["flags"] & faults.GROUP) and force_n(recovered[:100]).min() > 0.5, "it ramps back in"
+    else:
+        assert not np.any(second["flags"] & faults.ZEROING)
+        assert force_n(second[FAULT_AT : FAULT_AT + 500]).min() > 0.5, "the other hand goes on"
