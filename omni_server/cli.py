@@ -54,6 +54,15 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def _device_name(text: str) -> str:
+    """A device's name as --device gives it: one zenoh key chunk, never a wildcard."""
+    from .config import DEVICE_NAME
+
+    if not DEVICE_NAME.match(text):
+        raise argparse.ArgumentTypeError(f"a device's name is letters, digits and _, not starting with a digit, got {text!r}")
+    return text
+
+
 def _number(kind: type, low: float = -math.inf, high: float = math.inf, *, above: bool = False) -> Callable[[str], float]:
     """An argparse type: a finite ``kind`` from ``low`` (excluded if ``above``) to ``high``."""
     what = "an integer" if kind is int else "a finite number"
@@ -159,8 +168,10 @@ def run_in_foreground(server, duration_s: float | None = None, out: Callable[[st
         out(f"first tick {time.perf_counter() - t0:.2f} s after launch")
         for warning in server.warnings:  # what the start could not have as configured (scheduling, memory)
             print(f"omni-server: warning: {warning}", file=sys.stderr)
+        parts = server.parts()
         while not server.wait(status_every):
-            out(status_line(server, server.stats.take_window()))
+            for part in parts:  # a line per device, named when there are several
+                out((f"{part.config.zenoh.device:>8} | " if len(parts) > 1 else "") + status_line(part, part.stats.take_window()))
             if server.failed is None and (failed := server.failure()) is not None:
                 server.failed = failed  # a part died: ramp out and stop, then say what
                 server.request_stop()
@@ -231,16 +242,26 @@ class _Played:
 
 
 def _cmd_run(config: Config, args) -> int:
+    from .rig import Rig, device_config
     from .server import Server
 
-    chosen = _Sinks(config, args)
-    server = Server(config, config_dir=Path(args.config).resolve().parent if args.config else None)
-    chosen.attach(server, to=server)
+    config_dir = Path(args.config).resolve().parent if args.config else None
+    if config.devices:  # several devices, one loop: a Server per device, each with its sinks
+        server = Rig(config, config_dir=config_dir, sinks=tuple(name for name, _ in sinks.chosen(config, args)))
+        chosen = [_Sinks(device_config(config, e), args) for e in config.device_entries()]
+        for part, own in zip(server.parts(), chosen):
+            part.zenoh_session = server.leader.zenoh_session  # the leader's bridge, made first, opened it
+            own.attach(part, to=part)
+    else:
+        server = Server(config, config_dir=config_dir)
+        chosen = [_Sinks(config, args)]
+        chosen[0].attach(server, to=server)
     summary = run_in_foreground(server, duration_s=args.duration, launched=args.launched)
-    summary.update(chosen.report())
+    for own in chosen:
+        summary.update(own.report())
     print("loop stats: " + json.dumps(summary))
     # After the statistics: the run has ended, with the force ramped to zero.
-    error = server.failed or server.driver.take_error()
+    error = server.failed or server.take_error()
     if error is not None:
         raise error
     if "recording_stopped" in summary:
@@ -298,9 +319,10 @@ def _open_client(config: Config, args):
     from .client import Client
 
     zc = config.zenoh
+    device = args.device or zc.device
     if args.zenoh_config:  # the client's own json5 file: its login, and its endpoints unless --connect
-        return Client(args.connect, zc.prefix, zc.device, config_file=args.zenoh_config)
-    return Client(args.connect or _endpoint(config), zc.prefix, zc.device)
+        return Client(args.connect, zc.prefix, device, config_file=args.zenoh_config)
+    return Client(args.connect or _endpoint(config), zc.prefix, device)
 
 
 def _endpoint(config: Config) -> str:
@@ -494,6 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub = commands.add_parser(name, help=help_text)
         sub.add_argument("--connect", help="zenoh endpoint of the server (default: from [zenoh])")
         sub.add_argument("--zenoh-config", metavar="FILE", help="a zenoh json5 file for this client (a secure profile's login)")
+        sub.add_argument("--device", metavar="NAME", type=_device_name, help="which device of the server, by its name (default: [zenoh] device, omni0)")
         sub.set_defaults(handler=handler)
         return sub
 

@@ -64,8 +64,7 @@ class Server(ServerCommands):
     def __init__(self, config: Config, *, config_dir: Path | None = None, scene=None, driver=None, sinks: list[Sink] = ()):
         if config.devices:
             # Refused, never dropped: a server that ran [device] instead would feel like the wrong limits.
-            raise ConfigError("config", "devices", f"{len(config.devices)} device table(s): this version serves the one device of [device] "
-                              "and [driver]; one loop for several (servo/loop.py run_rig) is not yet wired to the server")  # fmt: skip
+            raise ConfigError("config", "devices", "a Server runs one device: several are a rig.Rig's")
         self.config = config
         self.scene_dir = resolve(config.control.scene_dir, config_dir)  # where remote scenes' meshes may come from
         c = config.servo
@@ -98,6 +97,9 @@ class Server(ServerCommands):
         self.clock_offset_ns = time.time_ns() - clock.python_monotonic_ns()
         self._commands = threading.Lock()  # scene loads and parameter changes, one at a time
         self.failed: OmniError | None = None  # the failure that stopped the run, if one did
+        self._followers: list[Server] = []  # servers of other devices whose loops this one's runs (lead)
+        self._groups = None
+        self.zenoh_session = None  # a session to share, set by a rig: the leading device's bridge's
 
     @property
     def limits(self):
@@ -118,36 +120,68 @@ class Server(ServerCommands):
         servo = L.Servo(self.driver.io, self.arm.params, self.control, self.safety, self.loop_state)
         return L.LoopArgs(servo, self.feedback, geometry, self.ring.arrays)
 
+    def lead(self, followers: list["Server"], groups) -> None:
+        """Run the loops of ``followers`` (servers of other devices, ``follow``-started) in this
+        one's servo loop (loop.run_rig), with ``groups`` (n,) int64 the fault group of each device,
+        this one first (rig.py)."""
+        if self.driver.owns_clock:
+            raise ConfigError("config", "devices", f"the {self.driver.name} driver keeps its own clock: it runs one device in this version")
+        self._followers, self._groups = followers, groups
+
+    def follow(self, duration_s: float | None = None) -> None:
+        """Start as a follower: open the device and start every thread but the loop, which the
+        leading server's servo thread runs (``lead``)."""
+        self._limit_duration(duration_s)
+        self.lifecycle.run("configure", [Step("servo loop", self.ring.prefault)])
+        self.lifecycle.run("activate", self._activation())
+
+    def _rig(self) -> tuple:
+        return (self._args(), *(f._args() for f in self._followers))
+
     def _run_loop(self) -> int:
-        """The loop, on the servo thread: on the device's own clock or the loop's; the ticks run."""
+        """The loop, on the servo thread: on the device's own clock or the loop's, with the
+        devices it leads; the ticks run."""
+        if self._followers:
+            return L.run_rig(self._rig(), self._groups)
         args = self._args()
         return self.driver.run_scheduled(ScheduledLoop(args)) if self.driver.owns_clock else L.run_loop(args)
 
     def compile(self) -> float:
         """Compile (or load from cache) the loop for these arguments; returns the seconds it took."""
         t0 = time.perf_counter()
-        L.run_loop.compile((numba.typeof(self._args()),))
+        if self._followers:
+            L.run_rig.compile((numba.typeof(self._rig()), numba.typeof(self._groups)))
+        else:
+            L.run_loop.compile((numba.typeof(self._args()),))
         return time.perf_counter() - t0
 
 
     def start(self, duration_s: float | None = None) -> None:
         """Configure and activate: open the device and start the threads and attachments. If a
         step fails, what did start is undone (the force ramps out) and the error names the step."""
-        if duration_s is not None:
-            self.control.i8[L.CT.max_ticks] = int(round(duration_s * 1e9 / self.period_ns))
+        self._limit_duration(duration_s)
         self.lifecycle.run("configure", [
             Step("scheduling", self.placement.take, self.placement.undo, undo_failed=True),
             Step("servo loop", self.ring.prefault),
             Step("servo loop", self.compile)])  # fmt: skip
         self.lifecycle.run("activate", [
+            *self._activation(),
+            Step("servo loop", self.servo.start, self._stop_loop),
+            Step("keeper", lambda: self.placement.settle(self.servo.tid, self.servo.realtime, self.driver.owns_clock),
+                 self.placement.unsettle)])  # fmt: skip
+
+    def _limit_duration(self, duration_s: float | None) -> None:
+        if duration_s is not None:
+            self.control.i8[L.CT.max_ticks] = int(round(duration_s * 1e9 / self.period_ns))
+
+    def _activation(self) -> list[Step]:
+        """Activation up to the loop: the device, the scene and edge threads, the attachments."""
+        return [
             Step("device", self._open_device, self.driver.close),
             Step("scene thread", self.feed.start, self.feed.stop),
             Step("edge thread", self.edge.start, self.edge.stop),
             # Before the first tick, so a publisher's first message is not late.
-            *(Step(component(a), a.start, a.close) for a in self.attachments),
-            Step("servo loop", self.servo.start, self._stop_loop),
-            Step("keeper", lambda: self.placement.settle(self.servo.tid, self.servo.realtime, self.driver.owns_clock),
-                 self.placement.unsettle)])  # fmt: skip
+            *(Step(component(a), a.start, a.close) for a in self.attachments)]  # fmt: skip
 
     def _open_device(self) -> None:
         """Open the device; from now on its own limits bound every scene and parameter too."""
@@ -162,8 +196,10 @@ class Server(ServerCommands):
         self.servo.join(10.0)
 
     def request_stop(self) -> None:
-        """Ask the loop to ramp the force out and stop."""
+        """Ask the loop to ramp the force out and stop, the devices it leads' too."""
         self.control.i8[L.CT.stop] = 1
+        for follower in self._followers:
+            follower.request_stop()
 
     def running(self) -> bool:
         return self.servo.is_alive()
@@ -180,6 +216,14 @@ class Server(ServerCommands):
         self.lifecycle.shutdown()
         return self.summary()
 
+
+    def parts(self) -> list["Server"]:
+        """The servers of the devices run: this one (a rig.Rig has several)."""
+        return [self]
+
+    def take_error(self) -> OmniError | None:
+        """The driver's error that ended the run, if one did."""
+        return self.driver.take_error()
 
     def failure(self) -> OmniError | None:
         """The first failed part that must stop the run, or None (outcome.failure)."""

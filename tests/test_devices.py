@@ -3,6 +3,10 @@
 
 import dataclasses
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -14,8 +18,9 @@ from omni_server.errors import ConfigError
 from omni_server.server import Server
 from omni_server.servo import loop as L
 
-from .conftest import run_cli
+from .conftest import ROOT, cli_command, run_cli
 from .test_servo import wall
+from .test_zenoh import endpoint, free_port, spawn_python
 
 TWO = """
 [device]
@@ -50,12 +55,15 @@ def test_device_tables_take_the_keys_of_device_and_driver_over_the_configs_own(t
     assert config_from_table(json.loads(json.dumps(dataclasses.asdict(config))), "<recording>") == config
 
 
-def test_a_server_refuses_device_tables_it_cannot_serve_yet_in_one_line(tmp_path):
+def test_what_several_devices_cannot_have_yet_is_refused_in_one_line(tmp_path):
     (tmp_path / "two.toml").write_text(TWO)
     r = run_cli("--config", tmp_path / "two.toml", "run", "--duration", "1", "--set", "zenoh.enabled=false")
     assert r.returncode == 3 and r.stderr.strip().splitlines() == [
-        "omni-server: error: config: devices: 2 device table(s): this version serves the one device of [device] and [driver]; "
-        "one loop for several (servo/loop.py run_rig) is not yet wired to the server"], r.stderr
+        "omni-server: error: config: devices.left.base: a base pose is checked but not yet applied by this version: leave it out"], r.stderr
+    (tmp_path / "two.toml").write_text("[devices.left]\n[devices.right]\n")
+    r = run_cli("--config", tmp_path / "two.toml", "run", "--duration", "1", "--record", tmp_path / "r.mcap", "--set", "zenoh.enabled=false")
+    assert r.returncode == 3 and r.stderr.strip().splitlines() == [
+        "omni-server: error: config: recording: serves one device in this version; with several, only zenoh, ros2"], r.stderr
 
 
 def test_without_device_tables_the_server_owns_one_device_named_as_before():
@@ -142,3 +150,101 @@ def test_a_fault_on_one_device_zeroes_its_force_and_its_groups_only(together):
     else:
         assert not np.any(second["flags"] & faults.ZEROING)
         assert force_n(second[FAULT_AT : FAULT_AT + 500]).min() > 0.5, "the other hand goes on"
+
+
+# --- a live run of two devices ------------------------------------------------------------------
+
+DEVICE_SUBSCRIBER = """
+import json, sys, numpy as np
+from omni_server.client import Client
+with Client(sys.argv[1], device=sys.argv[2]) as c:
+    assert c.wait_alive(240.0), "no server"
+    info = c.info(timeout=20.0)
+    got = []
+    it = c.states(timeout=3.0)
+    print(json.dumps({"ready": info["keys"]["state"]}), flush=True)
+    for record, replay in it:
+        got.append(record)
+    np.save(sys.argv[3], np.array(got))
+"""
+
+
+def test_two_devices_in_one_run_each_under_its_own_keys_every_tick_delivered_and_forces_apart(tmp_path):
+    port = free_port()
+    (tmp_path / "two.toml").write_text(f'[zenoh]\nlisten = ["{endpoint(port)}"]\n\n[scene]\npath = "{ROOT / "scenes" / "default.toml"}"\n\n'
+                                       '[devices.left.driver.sim]\nscript = "press"\n\n[devices.right.driver.sim]\nscript = "idle"\n')  # fmt: skip
+    proc = subprocess.Popen(cli_command("--config", tmp_path / "two.toml", "run", "--duration", "60"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    subs = {name: spawn_python(DEVICE_SUBSCRIBER, endpoint(port), name, tmp_path / f"{name}.npy") for name in ("left", "right")}
+    try:
+        for name, sub in subs.items():
+            line = sub.stdout.readline()
+            assert line, sub.stderr.read()
+            assert json.loads(line) == {"ready": f"omni/{name}/state"}
+        echoed = run_cli("echo", "--connect", endpoint(port), "--device", "right", "--count", "2", "--rate", "0")
+        wildcard = run_cli("echo", "--connect", endpoint(port), "--device", "*", "--count", "1")
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+        for sub in subs.values():
+            assert sub.wait(60) == 0, sub.stderr.read()
+    finally:
+        proc.kill()
+        for sub in subs.values():
+            sub.kill()
+    assert proc.returncode == 0, err
+    assert err == "", err
+    assert echoed.returncode == 0 and [line.split(":")[0] for line in echoed.stdout.splitlines()] == ["omni/right/state"] * 2, echoed
+    assert wildcard.returncode == 2 and "--device: a device's name is letters, digits and _" in wildcard.stderr, wildcard.stderr
+    stats = json.loads(out.split("loop stats: ")[1].splitlines()[0])["devices"]
+    lines = [line for line in out.splitlines() if line.lstrip().startswith(("left |", "right |"))]
+    assert {line.split("|")[0].strip() for line in lines} == {"left", "right"}, "a status line per device"
+    got = {name: np.load(tmp_path / f"{name}.npy") for name in subs}
+    for name, states in got.items():
+        assert stats[name]["ticks"] > 3000 and stats[name]["dropped_by"] == {"zenoh transport": 0}
+        assert len(states) > 3000 and np.all(np.diff(states["tick"]) == 1), f"{name}: every tick, in order"
+    assert np.linalg.norm(got["left"]["force"], axis=1).max() > 0.9, "the left hand presses the box"
+    assert np.linalg.norm(got["right"]["force"], axis=1).max() == 0.0, "the right one, idle, feels nothing"
+
+
+ROS_COUNTER = """
+import json, os, sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"peer"'); c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s, got = zenoh.open(c), {}
+def count(sample):
+    topic = "/".join(str(sample.key_expr).split("/")[1:-2])  # <domain>/<topic...>/<type>/<hash>
+    got[topic] = got.get(topic, 0) + 1
+sub = s.declare_subscriber("0/**", count)
+print("ready", flush=True)
+sys.stdin.readline()  # the run has ended
+time.sleep(0.5)
+print(json.dumps(got), flush=True)
+os._exit(0)  # its zenoh session's threads would keep the process
+"""
+
+
+def test_each_device_is_its_own_namespace_on_the_ros2_graph(tmp_path):
+    from .test_ros2 import ROUTER
+
+    port = free_port()
+    router = subprocess.Popen([sys.executable, "-c", ROUTER, endpoint(port)], stdout=subprocess.PIPE, text=True)
+    counter = None
+    try:
+        assert router.stdout.readline().strip() == "router up"
+        counter = subprocess.Popen([sys.executable, "-c", ROS_COUNTER, endpoint(port)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True)  # fmt: skip
+        assert counter.stdout.readline().strip() == "ready", counter.stderr.read()
+        r = run_cli("--config", ROOT / "scenes" / "two_hands" / "config.toml", "run", "--duration", "4", "--ros2", endpoint(port), timeout=240)
+        assert r.returncode == 0 and r.stderr == "", r.stderr
+        ticks = {name: s["ticks"] for name, s in json.loads(r.stdout.split("loop stats: ")[1].splitlines()[0])["devices"].items()}
+        got = json.loads(counter.communicate("\n", timeout=30)[0])
+    finally:
+        router.kill()
+        if counter is not None:
+            counter.kill()
+    for name in ("left", "right"):
+        for topic in ("joint_states", "pose", "wrench"):
+            assert got[f"{name}/{topic}"] == ticks[name], (name, topic, got, ticks)
+        assert got[f"{name}/button"] >= 1

@@ -62,7 +62,11 @@ class ZenohBridge:
         self.key = keys(zc)
         self.flags = wire.FLAG_REPLAY if replay else 0
         self.state_header = wire.state_header(self.flags)
-        self.session = zenoh.open(session_config(zc, listen=True))
+        # The devices of one server share the first one's session: one endpoint serves them all.
+        self.own_session = server.zenoh_session is None
+        if self.own_session:
+            server.zenoh_session = zenoh.open(session_config(zc, listen=True))
+        self.session = server.zenoh_session
         # express: send each message at once rather than batch it (latency). BLOCK: every
         # subscriber that keeps up gets every tick; one that cannot holds up only this bridge's
         # feeder thread, never the servo, the recorder or the statistics, and what the feeder
@@ -84,7 +88,9 @@ class ZenohBridge:
 
     def close(self) -> None:
         self.endpoints.close()
-        self.session.close()
+        if self.own_session:
+            self.session.close()
+            self.server.zenoh_session = None
 
     def info(self) -> dict:
         return self.endpoints.info()

@@ -15,8 +15,10 @@ class BridgeHost(Protocol):
     """The bridge publishes the host's ticks and answers for it: ``config`` (config.Config),
     ``scene`` (scene.Scene), ``limits`` (device.DeviceInfo: the limits in force and the device's capabilities), ``safety`` (the loop's safety
     parameters, for the force limit in force), ``period_ns``, ``dropped_records``, ``notes``
-    (notes.Notes, what ``note`` posts) and ``clock_offset_ns`` (the ticks' clock to wall-clock time). Commands
-    raise an ``OmniError`` (or wire.WireError) to refuse."""
+    (notes.Notes, what ``note`` posts), ``clock_offset_ns`` (the ticks' clock to wall-clock time)
+    and ``zenoh_session``: the session to share (the devices of one server share the first's), or
+    None, and the bridge opens one and puts it there. Commands raise an ``OmniError`` (or
+    wire.WireError) to refuse."""
 
     config: object
     scene: object
@@ -25,6 +27,7 @@ class BridgeHost(Protocol):
     period_ns: int
     notes: object
     clock_offset_ns: int
+    zenoh_session: object
 
     @property
     def dropped_records(self) -> int: ...

@@ -1,0 +1,116 @@
+"""Several devices in one server: a ``Server`` per device, one servo loop for all of them.
+
+Each device keeps everything a single device has: its driver, scene thread, ring, edge,
+statistics, limits and commands, and its zenoh keys under its own name
+(``omni/<name>/...``). The first device's server leads. Its servo thread runs
+``servo/loop.py run_rig`` over every device's loop arguments, in its one place (its CPU, its
+scheduling, its keeper). The others follow: they open their devices and start their threads
+before the leader's loop starts, and never start a loop of their own. The zenoh bridges share
+the leader's session, so one endpoint serves every device.
+
+``Rig`` offers what ``cli.run_in_foreground`` uses of a server (start, wait, stop, the first
+device's control words and statistics, failures), so ``run`` runs one device or several the
+same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from .config import BaseConfig, Config, DeviceEntry
+from .errors import ConfigError, OmniError
+from .server import Server
+
+#: The sinks that serve several devices so far: the others are one device's (README, "Several devices").
+SERVING_SEVERAL = ("zenoh", "ros2")
+
+
+def device_config(config: Config, entry: DeviceEntry) -> Config:
+    """The configuration of one device of ``config``: its own device and driver tables and its
+    name in the zenoh keys; the rest (servo, scene, control, ...) is every device's."""
+    return replace(config, device=entry.device, driver=entry.driver, zenoh=replace(config.zenoh, device=entry.name), devices=())
+
+
+def fault_groups(entries: tuple[DeviceEntry, ...]) -> np.ndarray:
+    """(n,) int64: each device's fault group, by ``group`` name; a device with none is its own."""
+    ids: dict[str, int] = {}
+    return np.array([ids.setdefault(e.group or f"/{e.name}", len(ids)) for e in entries], dtype=np.int64)
+
+
+class Rig:
+    """Servers for the devices of ``config`` (``Config.device_entries``), led by the first."""
+
+    def __init__(self, config: Config, *, config_dir: Path | None = None, sinks: tuple[str, ...] = ()):
+        entries = config.device_entries()
+        for e in entries:
+            if e.base != BaseConfig():
+                key = f"devices.{e.name}.base"
+                raise ConfigError("config", key, "a base pose is checked but not yet applied by this version: leave it out")
+        for name in sinks:
+            if name not in SERVING_SEVERAL and len(entries) > 1:
+                raise ConfigError("config", name, f"serves one device in this version; with several, only {', '.join(SERVING_SEVERAL)}")
+        self.names = [e.name for e in entries]
+        self.servers = [Server(device_config(config, e), config_dir=config_dir) for e in entries]
+        self.leader, self.followers = self.servers[0], self.servers[1:]
+        self.leader.lead(self.followers, fault_groups(entries))
+        self.config = config
+        self.failed: OmniError | None = None
+
+    # What run_in_foreground reads of a server: the first device's.
+    @property
+    def control(self):
+        return self.leader.control
+
+    @property
+    def stats(self):
+        return self.leader.stats
+
+    @property
+    def warnings(self) -> list[str]:
+        return self.leader.warnings
+
+    def start(self, duration_s: float | None = None) -> None:
+        """Open every device and start its threads, the followers first; then the one loop."""
+        started = []
+        try:
+            for server in self.followers:
+                server.follow(duration_s)
+                started.append(server)
+            self.leader.start(duration_s)
+        except BaseException:
+            for server in started:
+                server.stop()
+            raise
+
+    def request_stop(self) -> None:
+        for server in self.servers:
+            server.request_stop()
+
+    def running(self) -> bool:
+        return self.leader.running()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.leader.wait(timeout)
+
+    def parts(self) -> list[Server]:
+        return self.servers
+
+    def failure(self) -> OmniError | None:
+        return next((f for s in self.servers if (f := s.failure()) is not None), None)
+
+    def take_error(self) -> OmniError | None:
+        return next((e for s in self.servers if (e := s.take_error()) is not None), None)
+
+    def stop(self) -> dict:
+        """Every device's force ramps out and the loop stops, then each server closes; returns
+        each device's summary under its name."""
+        self.request_stop()
+        self.leader.wait(30.0)  # the loop, which runs every device, ends first
+        # The followers close before the leader, whose bridge's session they share.
+        summaries = {name: server.stop() for name, server in reversed(list(zip(self.names, self.servers)))}
+        summaries = {name: summaries[name] for name in self.names}
+        self.failed = self.failed or next((s.failed for s in self.servers if s.failed is not None), None)
+        return {"devices": summaries}
