@@ -573,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seconds", type=SECONDS, help="soak: how long to run after the warm-up (default 120); ros2: each block (default 10)")
     be.add_argument("--record", action="store_true", help="soak: record to a temporary file meanwhile")
     be.add_argument("--devices", type=int, choices=range(1, 9), default=1, metavar="N",
-                    help="servo: the compute per tick of one loop ticking N devices on the rock, against one")  # fmt: skip
+                    help="servo: one loop ticking N devices on the rock against one device: compute per tick, missed deadlines (with --load, beside two busy processes too)")  # fmt: skip
     be.set_defaults(handler=_cmd_bench)
 
     for sub in commands.choices.values():

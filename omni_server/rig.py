@@ -43,7 +43,9 @@ def fault_groups(entries: tuple[DeviceEntry, ...]) -> np.ndarray:
 class Rig:
     """Servers for the devices of ``config`` (``Config.device_entries``), led by the first."""
 
-    def __init__(self, config: Config, *, config_dir: Path | None = None, sinks: tuple[str, ...] = ()):
+    def __init__(self, config: Config, *, config_dir: Path | None = None, sinks: tuple[str, ...] = (), servers: list[Server] | None = None):
+        """``servers``: the devices' servers made already (a benchmark's, with drivers of its own),
+        one per device of ``config``, in its order."""
         entries = config.device_entries()
         for e in entries:
             if e.base != BaseConfig():
@@ -53,7 +55,7 @@ class Rig:
             if name not in SERVING_SEVERAL and len(entries) > 1:
                 raise ConfigError("config", name, f"serves one device in this version; with several, only {', '.join(SERVING_SEVERAL)}")
         self.names = [e.name for e in entries]
-        self.servers = [Server(device_config(config, e), config_dir=config_dir) for e in entries]
+        self.servers = servers or [Server(device_config(config, e), config_dir=config_dir) for e in entries]
         self.leader, self.followers = self.servers[0], self.servers[1:]
         self.leader.lead(self.followers, fault_groups(entries))
         self.config = config

@@ -29,7 +29,6 @@ from ..drivers import scripts
 from ..drivers.sim import SimDriver
 from ..scene import load_scene
 from ..server import REPO, Server
-from ..servo import loop as L
 from ..servo import scheduling
 from ..servo.params import spin_ns
 from ..servo.clock import missed_deadlines, monotonic_ns, next_deadline, wait_until
@@ -233,32 +232,46 @@ def on_device(config: Config, seconds: float) -> dict:
             "driver_error": summary.get("driver_error")}  # fmt: skip
 
 
-def rig_compute(config: Config, scene, devices: int, blocks: int, block_s: float) -> dict:
-    """Compute per tick of one loop ticking ``devices`` devices (servo/loop.py ``run_rig``) on
-    the rock, each tracing it with its own scene thread, against one device: alternated blocks
-    on this thread, unpinned (a figure of cost, not of timing). A tick's compute is the sum of
-    its devices' ``compute_ns``."""
+def devices_compared(config: Config, scene, devices: int, blocks: int, block_s: float) -> dict:
+    """One device against ``devices`` in one loop (rig.Rig: the real servo thread, placed as a
+    run places it), alternated block by block, each device tracing the rock with its own scene
+    thread. Per block kind: the compute per tick (the sum of its devices' ``compute_ns``), the
+    missed deadlines and period error of the first device (the loop's clock) and of the last (its
+    tick starts after the others'), after the first STARTUP_S."""
+    from ..config import DeviceEntry
+    from ..rig import Rig
+
     start = scripts.start_point(scene, config.device.arm)
-    table, q0 = rock_tour(scene, start, block_s, laps=1), kin.inverse(start, config.device.arm)
-    cfg = replace(config, servo=replace(config.servo, edge_timeout_ms=0.0))
-    compute: dict[int, list] = {1: [], devices: []}
-    for _ in range(blocks):
-        for n in (1, devices):
-            servers = [Server(cfg, scene=scene, driver=SimDriver(cfg.device.arm, table, q0)) for _ in range(n)]
-            for server in servers:
-                server.control.i8[L.CT.max_ticks] = int(block_s * cfg.servo.rate_hz)
-                server.feed.start()
-            try:
-                L.run_rig(tuple(s._args() for s in servers), np.arange(n, dtype=np.int64))
-            finally:
-                for server in servers:
-                    server.feed.stop()
-            ticks = min(int(s.ring.head[0]) for s in servers)
-            compute[n].append(np.sum([s.ring.records["compute_ns"][:ticks] for s in servers], axis=0))
-    one, many = (np.concatenate(compute[k]) / 1e3 for k in (1, devices))
-    per = {k: {"p50": float(np.median(v)), "p99": float(np.percentile(v, 99))} for k, v in (("1", one), (str(devices), many))}
-    return {"compute_us_per_tick": per, "ratio_p50": per[str(devices)]["p50"] / per["1"]["p50"],
-            "ratio_p99": per[str(devices)]["p99"] / per["1"]["p99"], "blocks": {"each": blocks, "seconds": block_s, "order": [1, devices]}}
+    table, q0 = rock_tour(scene, start, block_s + STARTUP_S, laps=1), kin.inverse(start, config.device.arm)
+    skip = int(STARTUP_S * config.servo.rate_hz)
+    got: dict[int, dict[str, list]] = {n: {"compute": [], "first": [], "last": []} for n in (1, devices)}
+    # A first block, not counted: a process's first server missed its deadlines by ~9 us
+    # throughout (p50), whichever kind it was, and the blocks after it by 0.01 us.
+    for i, n in enumerate((1, *[k for _ in range(blocks) for k in (1, devices)])):
+        records = [[] for _ in range(n)]
+        servers = [Server(config, scene=scene, driver=SimDriver(config.device.arm, table, q0), sinks=[r.append]) for r in records]
+        entries = tuple(DeviceEntry(f"d{k}", config.device, config.driver) for k in range(n))
+        rig = servers[0] if n == 1 else Rig(replace(config, devices=entries), servers=servers)
+        rig.start(duration_s=block_s + STARTUP_S)
+        rig.wait(block_s + 60)
+        rig.stop()
+        if i == 0:
+            continue
+        ticks = [np.concatenate(r)[skip:] for r in records]
+        common = min(len(t) for t in ticks)
+        got[n]["compute"].append(np.sum([t["compute_ns"][:common] for t in ticks], axis=0) / 1e3)
+        got[n]["first"].append(ticks[0]["period_error_ns"])
+        got[n]["last"].append(ticks[-1]["period_error_ns"])
+    period = int(round(1e9 / config.servo.rate_hz))
+    out = {}
+    for n, g in got.items():
+        compute = np.concatenate(g["compute"])
+        out[str(n)] = {"compute_us_per_tick": {"p50": float(np.median(compute)), "p99": float(np.percentile(compute, 99))},
+                       "first_device": timing(np.concatenate(g["first"]), period), "last_device": timing(np.concatenate(g["last"]), period)}  # fmt: skip
+    one, many = out["1"], out[str(devices)]
+    out["compute_ratio"] = {q: many["compute_us_per_tick"][q] / one["compute_us_per_tick"][q] for q in ("p50", "p99")}
+    out["blocks"] = {"each": blocks, "seconds": block_s, "order": [1, devices]}
+    return out
 
 
 def run(config: Config, args) -> dict:
@@ -267,8 +280,12 @@ def run(config: Config, args) -> dict:
         return {"openhaptics": on_device(config, 2.0 if quick else 30.0)}
     scene = load_scene(REPO / "scenes" / "dense_mesh.toml", config.device)
     if getattr(args, "devices", 1) > 1:
-        return {f"devices_{args.devices}": rig_compute(config, scene, args.devices, 1 if quick else 3, 2.0 if quick else 5.0),
-                "targets": {"ratio_p50_max": 2.2}}  # fmt: skip
+        blocks, block_s = (1, 2.0) if quick else (3, 10.0)
+        result = {"idle": devices_compared(config, scene, args.devices, blocks, block_s)}
+        if getattr(args, "load", False):
+            with load("two busy processes"):
+                result["two busy processes"] = devices_compared(config, scene, args.devices, blocks, block_s)
+        return {f"devices_{args.devices}": result, "targets": {"compute_ratio_p50_max": 2.2, "missed": "no worse than 1 device, within the noise"}}
     b1, s1, b4, s4 = (1, 2.0, 1, 1.0) if quick else (6, 10.0, 2, 10.0)
     result = {
         "1kHz": compare(config, scene, 1000.0, b1, s1),
