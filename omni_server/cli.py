@@ -204,8 +204,8 @@ class _Sinks:
         the ring itself. In the table's order: ``to`` starts them in it."""
         for name, entry, arguments in self.chosen:
             sink = entry.load()(host, **arguments)
-            if entry.announce is not None:
-                print(entry.announce(sink, self.config), flush=True)
+            if entry.announce is not None and (line := entry.announce(sink, self.config)) is not None:
+                print(line, flush=True)
             if entry.attach == sinks.SERVICE:
                 to.add_service(sink)
             else:
@@ -250,7 +250,8 @@ def _cmd_run(config: Config, args) -> int:
         server = Rig(config, config_dir=config_dir, sinks=tuple(name for name, _ in sinks.chosen(config, args)))
         chosen = [_Sinks(device_config(config, e), args) for e in config.device_entries()]
         for part, own in zip(server.parts(), chosen):
-            part.zenoh_session = server.leader.zenoh_session  # the leader's bridge, made first, opened it
+            # The leader's bridge and view, made first, opened them.
+            part.zenoh_session, part.view_server = server.leader.zenoh_session, server.leader.view_server
             own.attach(part, to=part)
     else:
         server = Server(config, config_dir=config_dir)

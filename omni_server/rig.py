@@ -25,7 +25,7 @@ from .errors import ConfigError, OmniError
 from .server import Server
 
 #: The sinks that serve several devices so far: the others are one device's (README, "Several devices").
-SERVING_SEVERAL = ("zenoh", "ros2")
+SERVING_SEVERAL = ("zenoh", "foxglove", "ros2")
 
 
 def device_config(config: Config, entry: DeviceEntry) -> Config:

@@ -100,6 +100,7 @@ class Server(ServerCommands):
         self._followers: list[Server] = []  # servers of other devices whose loops this one's runs (lead)
         self._groups = None
         self.zenoh_session = None  # a session to share, set by a rig: the leading device's bridge's
+        self.view_server = None  # the same for the Foxglove view (transport/foxglove.py ViewServer)
 
     @property
     def limits(self):

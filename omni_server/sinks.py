@@ -56,8 +56,8 @@ class Entry:
     attach: str = FEEDER
     #: A FEEDER that needs no tick's latency is handed what came every ``interval(config)`` s.
     interval: Callable[[Config], float] | None = None
-    #: A line said on stdout once the sink is made (where to reach it): ``announce(sink, config)``.
-    announce: Callable[[Any, Config], str] | None = None
+    #: A line said on stdout once the sink is made (where to reach it), or None: ``announce(sink, config)``.
+    announce: Callable[[Any, Config], str | None] | None = None
     #: Its part of the command's summary, under its name, once the command is over: ``report(sink)``.
     report: Callable[[Any], dict] | None = None
 
@@ -115,8 +115,8 @@ SINKS: dict[str, Entry] = {
         "omni_server.transport.foxglove:FoxgloveView", frozenset(COMMANDS), settings=FoxgloveConfig,
         enabled=lambda config, args: config.foxglove.enabled, arguments=lambda config, args: {"fc": config.foxglove},
         interval=lambda config: 1.0 / config.foxglove.display_hz,
-        # The address said on stdout: [foxglove] port may be 0, any free one.
-        announce=lambda view, config: f"foxglove view on ws://{config.foxglove.host}:{view.port}",
+        # The address said on stdout, once: [foxglove] port may be 0, any free one.
+        announce=lambda view, config: f"foxglove view on ws://{config.foxglove.host}:{view.port}" if view.owns_server else None,
     ),
     "ros2": Entry(
         "omni_server.transport.ros2_node:Ros2Node", frozenset(COMMANDS), settings=Ros2Config,

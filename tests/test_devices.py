@@ -63,7 +63,7 @@ def test_what_several_devices_cannot_have_yet_is_refused_in_one_line(tmp_path):
     (tmp_path / "two.toml").write_text("[devices.left]\n[devices.right]\n")
     r = run_cli("--config", tmp_path / "two.toml", "run", "--duration", "1", "--record", tmp_path / "r.mcap", "--set", "zenoh.enabled=false")
     assert r.returncode == 3 and r.stderr.strip().splitlines() == [
-        "omni-server: error: config: recording: serves one device in this version; with several, only zenoh, ros2"], r.stderr
+        "omni-server: error: config: recording: serves one device in this version; with several, only zenoh, foxglove, ros2"], r.stderr
 
 
 def test_without_device_tables_the_server_owns_one_device_named_as_before():
@@ -236,7 +236,8 @@ def test_each_device_is_its_own_namespace_on_the_ros2_graph(tmp_path):
         counter = subprocess.Popen([sys.executable, "-c", ROS_COUNTER, endpoint(port)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                    stderr=subprocess.PIPE, text=True)  # fmt: skip
         assert counter.stdout.readline().strip() == "ready", counter.stderr.read()
-        r = run_cli("--config", ROOT / "scenes" / "two_hands" / "config.toml", "run", "--duration", "4", "--ros2", endpoint(port), timeout=240)
+        r = run_cli("--config", ROOT / "scenes" / "two_hands" / "config.toml", "run", "--duration", "4", "--ros2", endpoint(port),
+                    "--set", "zenoh.enabled=false", timeout=240)  # the node's own session only: 7447 may be another's
         assert r.returncode == 0 and r.stderr == "", r.stderr
         ticks = {name: s["ticks"] for name, s in json.loads(r.stdout.split("loop stats: ")[1].splitlines()[0])["devices"].items()}
         got = json.loads(counter.communicate("\n", timeout=30)[0])
@@ -248,3 +249,37 @@ def test_each_device_is_its_own_namespace_on_the_ros2_graph(tmp_path):
         for topic in ("joint_states", "pose", "wrench"):
             assert got[f"{name}/{topic}"] == ticks[name], (name, topic, got, ticks)
         assert got[f"{name}/button"] >= 1
+
+
+def test_one_foxglove_view_shows_every_device_under_its_own_topics(tmp_path):
+    import pickle
+
+    from mcap.records import Schema
+    from mcap_ros2.decoder import DecoderFactory
+
+    from .test_foxglove import records_of, serving, viewer
+
+    (tmp_path / "two.toml").write_text('[zenoh]\nenabled = false\n\n[devices.left.driver.sim]\nscript = "press"\n\n'
+                                       '[devices.right.driver.sim]\nscript = "idle"\n')  # fmt: skip
+    proc, port = serving("--config", tmp_path / "two.toml", "run", "--duration", "60")
+    try:
+        seeing = viewer(port, 5, tmp_path / "seen.pkl")
+        assert seeing.wait(60) == 0, seeing.stderr.read()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and err == "", err
+    assert "foxglove view on ws://" not in out, "one address for both: said once, at start (serving read it)"
+    got = pickle.load(open(tmp_path / "seen.pkl", "rb"))
+    topics = {c["topic"] for c in got["channels"].values()}
+    assert {f"/{d}/{t}" for d in ("left", "right") for t in ("ticks", "joint_states", "pose", "wrench", "haptics", "scene")} <= topics, topics
+    factory, by_topic = DecoderFactory(), {}
+    for cid, _, payload in got["messages"]:
+        c = got["channels"][cid]
+        decode = factory.decoder_for("cdr", Schema(id=cid, name=c["schemaName"], encoding="ros2msg", data=c["schema"].encode()))
+        by_topic.setdefault(c["topic"], []).append((0, decode(payload)))
+    left, right = (records_of(by_topic[f"/{d}/ticks"]) for d in ("left", "right"))
+    assert len(left) > 250 and len(right) > 250 and set(np.diff(left["tick"])) == set(np.diff(right["tick"])) == {4}
+    assert np.linalg.norm(left["force"], axis=1).max() > 0.9 and np.linalg.norm(right["force"], axis=1).max() == 0.0
+    assert len(by_topic["/left/scene"]) >= 1 and len(by_topic["/right/scene"]) >= 1, "each device's scene, to a late viewer too"

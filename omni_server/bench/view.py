@@ -117,7 +117,7 @@ def _block(config: Config, kind: str, seconds: float, tmp: Path) -> tuple[np.nda
     try:
         server.start(duration_s=seconds)
         if kind in ("viewer", "direct", "stuck"):  # once the view is up (started with the server)
-            viewers = [_viewer(view.sdk_port if kind == "direct" else view.port, tmp / "viewer.json", cpus, stuck=False)]
+            viewers = [_viewer(view.served.sdk_port if kind == "direct" else view.port, tmp / "viewer.json", cpus, stuck=False)]
             if kind == "stuck":
                 viewers.append(_viewer(view.port, tmp / "stuck.json", cpus, stuck=True))
         server.wait(seconds + 30)

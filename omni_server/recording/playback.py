@@ -50,7 +50,7 @@ class Playback:
         self.records = records[keep]
         self.clock_offset_ns = int(metadata.get("omni_server", {}).get("clock_offset_ns", 0))  # the recorded run's wall clock
         self.notes = Notes()
-        self.zenoh_session = None  # a replay's bridge opens its own
+        self.zenoh_session = self.view_server = None  # a replay's bridge and view open their own
         self.dropped_records = 0
         self.published = 0
 

@@ -81,15 +81,17 @@ def _quiet_sdk() -> None:
 
 
 class SceneLatch(ServerListener):
-    """Asks for the scene again when a viewer subscribes to it; the view's thread sends it, at
-    most once in SCENE_RESEND_S (the SDK's other callbacks keep their defaults: nothing)."""
+    """Asks a device's view for its scene again when a viewer subscribes to it; the view's thread
+    sends it, at most once in SCENE_RESEND_S (the SDK's other callbacks keep their defaults:
+    nothing)."""
 
-    def __init__(self, view: "FoxgloveView"):
-        self.view = view
+    def __init__(self):
+        self.views: list["FoxgloveView"] = []  # every device's view served here
 
     def on_subscribe(self, client, channel) -> None:
-        if channel.topic == self.view.scene_topic:
-            self.view.scene_wanted = True
+        for view in self.views:
+            if channel.topic == view.scene_topic:
+                view.scene_wanted = True
 
 
 # struct tcp_info (linux/tcp.h, Linux >= 4.6): its size, where the fields read are, TCP_ESTABLISHED.
@@ -188,9 +190,51 @@ class Gate:
                 log.warning(line)
 
 
+class ViewServer:
+    """The WebSocket server of the view: foxglove-sdk's on a loopback port, behind the front on
+    ``[foxglove]``'s address, with the Gate on its connections. Listens from construction, so a
+    port in use is a ConfigError before the servo starts."""
+
+    def __init__(self, device: str, fc: FoxgloveConfig):
+        if fc.host not in LOOPBACK:
+            log.warning("the Foxglove view listens on %s: anyone who reaches it watches the device", fc.host)
+        _quiet_sdk()
+        self.context, self.latch = foxglove.Context(), SceneLatch()
+        try:  # the front takes the view's port; the SDK serves it from a loopback port of its own
+            self.front = ViewFront(fc.host, fc.port)
+        except OSError as e:
+            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view on {fc.host}:{fc.port}: {describe(e)}") from None
+        try:
+            self.server = foxglove.start_server(name=f"omni_server {device}", host="127.0.0.1", port=0, context=self.context,
+                                                server_listener=self.latch)  # fmt: skip
+        except Exception as e:  # the SDK raises RuntimeError with the OS's reason
+            self.front.close()
+            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view: {describe(e)}") from None
+        # Kept as a number: the SDK's server object is borrowed by its stop, and a read of its
+        # port meanwhile raised "Already mutably borrowed".
+        self.sdk_port = self.server.port
+        self.front.start(self.sdk_port)
+        self.port = self.front.port
+        self.gate = Gate(self.sdk_port, fc)
+
+    def close(self) -> None:
+        time.sleep(LINGER_S)  # the SDK sends from its own threads: let the run's last messages (its shutdown) go first
+        # The SDK's stop waits for every connection to end, one still in its handshake too: for
+        # ever, so one idle TCP connection held `run` after SIGTERM. What lingers is ended here.
+        stopping = threading.Thread(target=self.server.stop, name="omni-view-stop", daemon=True)
+        stopping.start()
+        stopping.join(STOP_GRACE_S)
+        while stopping.is_alive():
+            for c in connections(self.sdk_port):
+                _shut(c)
+            stopping.join(SWEEP_S / 5)
+        self.front.close()
+
+
 class FoxgloveView:
-    """Serves ``host`` (a ``Server`` or a ``Playback``) to Foxglove. The WebSocket server listens
-    from construction, so a port in use is a ConfigError before the servo starts."""
+    """Serves ``host`` (a ``Server`` or a ``Playback``) to Foxglove, on the ``ViewServer`` of
+    ``host.view_server``, or on one of its own put there: the devices of one server share the
+    first's, so one address shows them all, each under its own topics."""
 
     component = "foxglove view"
 
@@ -205,26 +249,13 @@ class FoxgloveView:
         self.scene_message: bytes | None = None  # the latest, for each new subscriber
         self.scene_wanted = False  # a viewer subscribed to it since it last went
         self._scene_due = 0.0  # monotonic s: the scene may go again from then
-        if fc.host not in LOOPBACK:
-            log.warning("the Foxglove view listens on %s: anyone who reaches it watches the device", fc.host)
-        _quiet_sdk()
-        self.context = foxglove.Context()
-        try:  # the front takes the view's port; the SDK serves it from a loopback port of its own
-            self.front = ViewFront(fc.host, fc.port)
-        except OSError as e:
-            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view on {fc.host}:{fc.port}: {describe(e)}") from None
-        try:
-            self.server = foxglove.start_server(name=f"omni_server {device}", host="127.0.0.1", port=0, context=self.context,
-                                                server_listener=SceneLatch(self))  # fmt: skip
-        except Exception as e:  # the SDK raises RuntimeError with the OS's reason
-            self.front.close()
-            raise ConfigError("config", "foxglove.port", f"cannot serve the Foxglove view: {describe(e)}") from None
-        # Kept as a number: the SDK's server object is borrowed by its stop, and a read of its
-        # port meanwhile raised "Already mutably borrowed".
-        self.sdk_port = self.server.port
-        self.front.start(self.sdk_port)
-        self.port = self.front.port
-        self.gate = Gate(self.sdk_port, fc)
+        # The devices of one server share the first one's WebSocket server: one address shows them all.
+        self.owns_server = host.view_server is None
+        if self.owns_server:
+            host.view_server = ViewServer(device, fc)
+        served = self.served = host.view_server
+        self.context, self.port, self.gate = served.context, served.port, served.gate
+        served.latch.views.append(self)
         self.channels = {channel: foxglove.Channel(topic, message_encoding=ticks.MESSAGE_ENCODING, context=self.context,
                                                    schema=foxglove.Schema(name=typename, encoding=ticks.SCHEMA_ENCODING, data=definition))
                          for channel, (topic, typename, definition) in channels(device).items()}  # fmt: skip
@@ -241,17 +272,9 @@ class FoxgloveView:
     def close(self) -> None:
         if self._notes is not None:
             self.host.notes.leave(self._notes)
-        time.sleep(LINGER_S)  # the SDK sends from its own threads: let the run's last messages (its shutdown) go first
-        # The SDK's stop waits for every connection to end, one still in its handshake too: for
-        # ever, so one idle TCP connection held `run` after SIGTERM. What lingers is ended here.
-        stopping = threading.Thread(target=self.server.stop, name="omni-view-stop", daemon=True)
-        stopping.start()
-        stopping.join(STOP_GRACE_S)
-        while stopping.is_alive():
-            for c in connections(self.sdk_port):
-                _shut(c)
-            stopping.join(SWEEP_S / 5)
-        self.front.close()
+        if self.owns_server:  # the last to close: the other devices' views close before it
+            self.served.close()
+            self.host.view_server = None
 
     # -- publishing (on the Feeder's thread) ---------------------------------------------------
 

@@ -16,8 +16,9 @@ class BridgeHost(Protocol):
     ``scene`` (scene.Scene), ``limits`` (device.DeviceInfo: the limits in force and the device's capabilities), ``safety`` (the loop's safety
     parameters, for the force limit in force), ``period_ns``, ``dropped_records``, ``notes``
     (notes.Notes, what ``note`` posts), ``clock_offset_ns`` (the ticks' clock to wall-clock time)
-    and ``zenoh_session``: the session to share (the devices of one server share the first's), or
-    None, and the bridge opens one and puts it there. Commands raise an ``OmniError`` (or
+    and ``zenoh_session`` and ``view_server``: the zenoh session and the Foxglove view's server to
+    share (the devices of one server share the first's), or None, and the bridge or the view
+    opens one and puts it there. Commands raise an ``OmniError`` (or
     wire.WireError) to refuse."""
 
     config: object
@@ -28,6 +29,7 @@ class BridgeHost(Protocol):
     notes: object
     clock_offset_ns: int
     zenoh_session: object
+    view_server: object
 
     @property
     def dropped_records(self) -> int: ...
