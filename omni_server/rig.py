@@ -6,7 +6,8 @@ statistics, limits and commands, and its zenoh keys under its own name
 ``servo/loop.py run_rig`` over every device's loop arguments, in its one place (its CPU, its
 scheduling, its keeper). The others follow: they open their devices and start their threads
 before the leader's loop starts, and never start a loop of their own. The zenoh bridges share
-the leader's session, so one endpoint serves every device.
+the leader's session and the Foxglove views its WebSocket server, so one endpoint and one
+address serve every device; each ROS 2 node is a session of its own, in the device's namespace.
 
 ``Rig`` offers what ``cli.run_in_foreground`` uses of a server (start, wait, stop, the first
 device's control words and statistics, failures), so ``run`` runs one device or several the
