@@ -257,9 +257,12 @@ def test_the_view_front_names_the_old_protocol_back_to_a_client_that_offers_only
 
         # A connection that sends nothing is ended at once when the SDK's side is shut: the Gate's
         # way out for one past handshake_timeout_s or max_clients.
+        before = {c.inode for c in connections(sdk.port)}  # the handshakes above may linger at the SDK a moment
         with socket.create_connection(("127.0.0.1", front.port)) as idle:
-            time.sleep(0.2)
-            (inner,) = connections(sdk.port)
+            deadline = time.monotonic() + 10
+            while not (fresh := [c for c in connections(sdk.port) if c.inode not in before]) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            (inner,) = fresh
             since = time.monotonic()
             _shut(inner)
             assert idle.recv(1) == b"" and time.monotonic() - since < 0.5
