@@ -59,7 +59,6 @@ class Rig:
         self.servers = servers or [Server(device_config(config, e), config_dir=config_dir) for e in entries]
         self.leader, self.followers = self.servers[0], self.servers[1:]
         self.leader.lead(self.followers, fault_groups(entries))
-        self.config = config
         self.failed: OmniError | None = None
 
     # What run_in_foreground reads of a server: the first device's.
