@@ -192,10 +192,12 @@ class _Sinks:
     """The sinks of a ``run`` or a ``replay``, from the table (``sinks.SINKS``): the one place
     both choose, make and hand over theirs, and collect what they report."""
 
-    def __init__(self, config: Config, args):
+    def __init__(self, config: Config, args, first: bool = True):
+        """``first``: False for a device after the first of several, which gets no sink that
+        serves every device (``Entry.every_device``)."""
         self.config = config
         # Before anything starts: what a sink's arguments refuse (a --record path) stops the command first.
-        self.chosen = [(name, entry, entry.arguments(config, args)) for name, entry in sinks.chosen(config, args)]
+        self.chosen = [(name, entry, entry.arguments(config, args)) for name, entry in sinks.chosen(config, args) if first or entry.every_device]
         self.made: list[tuple[str, sinks.Entry, object]] = []
 
     def attach(self, host, to) -> None:
@@ -247,8 +249,8 @@ def _cmd_run(config: Config, args) -> int:
 
     config_dir = Path(args.config).resolve().parent if args.config else None
     if config.devices:  # several devices, one loop: a Server per device, each with its sinks
-        server = Rig(config, config_dir=config_dir, sinks=tuple(name for name, _ in sinks.chosen(config, args)))
-        chosen = [_Sinks(device_config(config, e), args) for e in config.device_entries()]
+        server = Rig(config, config_dir=config_dir)
+        chosen = [_Sinks(device_config(config, e), args, first=k == 0) for k, e in enumerate(config.device_entries())]
         for part, own in zip(server.parts(), chosen):
             # The leader's bridge and view, made first, opened them.
             part.zenoh_session, part.view_server = server.leader.zenoh_session, server.leader.view_server
@@ -398,7 +400,7 @@ def _cmd_load_scene(config: Config, args) -> int:
 def _cmd_info(config: Config, args) -> int:
     from .recording.reader import describe
 
-    print(json.dumps(describe(args.file), indent=2))
+    print(json.dumps(describe(args.file, args.device), indent=2))
     return 0
 
 
@@ -417,7 +419,7 @@ def _cmd_analyze(config: Config, args) -> int:
     from .analysis.recording import analyze
 
     with writing("--out", args.out):
-        summary = analyze(args.file, Path(args.out))
+        summary = analyze(args.file, Path(args.out), args.device)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -429,7 +431,7 @@ def _cmd_replay(config: Config, args) -> int:
 
     chosen = _Sinks(config, args)
     speed = 1.0 if args.speed is None else args.speed
-    playback = Playback(args.file, config.zenoh, speed=speed, t_from=args.t_from, t_to=args.t_to)
+    playback = Playback(args.file, config.zenoh, speed=speed, t_from=args.t_from, t_to=args.t_to, device=args.device)
     played = _Played()
     chosen.attach(playback, to=played)
     stop: list[int] = []
@@ -458,7 +460,7 @@ def _resimulate(args) -> int:
     from .recording.writer import write_records
 
     record = args.record and output_file("--record", args.record)
-    resim = Resimulation(args.file, scene_path=args.scene, overrides=args.overrides)
+    resim = Resimulation(args.file, scene_path=args.scene, overrides=args.overrides, device=args.device)
     for warning in resim.warnings:
         print(f"omni-server: warning: {warning}", file=sys.stderr)
     recorded = resim.recorded
@@ -537,10 +539,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = commands.add_parser("info", help="describe a recording: channels, duration, rate, gaps, faults")
     info.add_argument("file", help="MCAP recording")
+    info.add_argument("--device", metavar="NAME", type=_device_name, help="which device of a recording of several (default: every one)")
     info.set_defaults(handler=_cmd_info)
 
     rp = commands.add_parser("replay", help="republish a recording over zenoh as if live, or re-simulate it (--resimulate)")
     rp.add_argument("file", help="MCAP recording")
+    rp.add_argument("--device", metavar="NAME", type=_device_name, help="which device of a recording of several")
     rp.add_argument("--speed", type=_number(float, 0.0, MAX_SPEED, above=True),
                     help="playback speed (default 1); with --resimulate at most this times real time (default: flat out)")
     rp.add_argument("--loop", action="store_true", help="start over at the end, until SIGINT")
@@ -562,6 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     an = commands.add_parser("analyze", help="the paper's figures 7-14 and a summary.json from a recording")
     an.add_argument("file", help="MCAP recording")
+    an.add_argument("--device", metavar="NAME", type=_device_name, help="which device of a recording of several")
     an.add_argument("--out", default="analysis", help="output folder (default: %(default)s)")
     an.set_defaults(handler=_cmd_analyze)
 

@@ -28,7 +28,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
-from . import drivers
+from . import drivers, kinematics
 from .device import MODELS, DeviceModel
 from .bounded import MAX_DEPTH, excess
 from .drivers.settings import OpenHapticsSettings, SimSettings
@@ -243,12 +243,17 @@ NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 @dataclass(frozen=True)
 class BaseConfig:
-    """``[devices.<name>.base]``: where a device's base frame sits in the scene, so two arms can
-    face each other across one table. The scene's frame is the default device's: Y up, Z toward
-    its user."""
+    """``[base]``, and ``[devices.<name>.base]`` for each of several: where a device's base frame
+    sits in the scene, so two arms can face each other across one table. The scene's frame is
+    that of a device at the default, the origin: Y up, Z toward its user. The tick renders, and
+    records the tip, proxy and force, in the scene's frame (servo/loop.py)."""
 
     position: tuple[float, float, float] = setting((0.0, 0.0, 0.0), doc="the base frame's origin in the scene (m)")
     yaw: float = setting(0.0, ge=-2 * math.pi, le=2 * math.pi, doc="the base frame's turn about the scene's Y axis (rad); pi faces the default device")
+
+    def pose(self):
+        """(12,) kinematics.BASE_POSE, as the servo loop takes it."""
+        return kinematics.base_pose(self.position, self.yaw)
 
     def problems(self) -> list[tuple[str, str]]:
         if max(abs(v) for v in self.position) > MAX_BASE_M:
@@ -271,6 +276,7 @@ class DeviceEntry:
     device: DeviceConfig = field(default_factory=DeviceConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
     base: BaseConfig = field(default_factory=BaseConfig)
+    scene: str = setting("", doc="the scene this device renders, a TOML path (empty: [scene] path, every device's)")
     group: str = setting("", doc="devices of one group stop together: a fault that zeroes one's force zeroes all of theirs (empty: a group of its own)")
 
     def problems(self) -> list[tuple[str, str]]:
@@ -300,6 +306,7 @@ class Config:
     device: DeviceConfig = field(default_factory=DeviceConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
+    base: BaseConfig = field(default_factory=BaseConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
@@ -308,9 +315,14 @@ class Config:
     ros2: Ros2Config = field(default_factory=Ros2Config)
     devices: tuple[DeviceEntry, ...] = ()
 
+    def problems(self) -> list[tuple[str, str]]:
+        if self.devices and self.base != BaseConfig():
+            return [("base", "places the one device: with [devices], each has its own [devices.<name>.base]")]
+        return []
+
     def device_entries(self) -> tuple[DeviceEntry, ...]:
         """Every device this server owns: the ``[devices]`` tables, or the one default device."""
-        return self.devices or (DeviceEntry(self.zenoh.device, self.device, self.driver),)
+        return self.devices or (DeviceEntry(self.zenoh.device, self.device, self.driver, self.base),)
 
 
 # --- what a user gives: files, TOML text, numbers; and how errors quote it back -----------------

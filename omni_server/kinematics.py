@@ -168,6 +168,50 @@ def torques_into(J, F, tau):
         tau[c] = J[0, c] * F[0] + J[1, c] * F[1] + J[2, c] * F[2]
 
 
+#: Where a device's base frame sits in the scene: ``x_scene = R x + origin``. A flat vector as
+#: the servo loop takes it (``base_pose``); the identity for a device at the scene's origin.
+BASE_POSE = Layout("BasePose", f8("rotation", "R, row-major", 9), f8("origin", "m", 3))
+BP = BASE_POSE.at
+
+
+def base_pose(position=(0.0, 0.0, 0.0), yaw: float = 0.0) -> np.ndarray:
+    """(12,) a base pose (BASE_POSE): turned ``yaw`` rad about the scene's Y axis (up), its origin
+    at ``position`` (3,) m."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = np.zeros(BASE_POSE.size)
+    out[BP.rotation : BP.rotation + 9] = (c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
+    out[BP.origin : BP.origin + 3] = position
+    return out
+
+
+def to_scene(pose: np.ndarray, x) -> np.ndarray:
+    """Points (..., 3) m from a base frame to the scene's, by ``pose`` (BASE_POSE)."""
+    R = pose[BP.rotation : BP.rotation + 9].reshape(3, 3)
+    return np.asarray(x, dtype=np.float64) @ R.T + pose[BP.origin : BP.origin + 3]
+
+
+def to_base(pose: np.ndarray, x) -> np.ndarray:
+    """Points (..., 3) m from the scene's frame to a base frame: ``to_scene``'s inverse."""
+    R = pose[BP.rotation : BP.rotation + 9].reshape(3, 3)
+    return (np.asarray(x, dtype=np.float64) - pose[BP.origin : BP.origin + 3]) @ R
+
+
+@njit(cache=True, nogil=True)
+def to_scene_into(pose, x, J):
+    """The tip x (3,) m and the Jacobian J (3, 3) m/rad from the base frame to the scene's, in
+    place, by ``pose`` (BASE_POSE): x <- R x + origin, J <- R J. Then J qdot is the scene-frame
+    velocity and eq. 19's J^T F takes a scene-frame force (J^T R^T F: the same torques as the
+    base-frame force R^T F). |det J| (eq. 20) is unchanged."""
+    R = pose[BP.rotation : BP.rotation + 9]
+    x0, x1, x2 = x[0], x[1], x[2]
+    for r in range(3):
+        x[r] = R[3 * r] * x0 + R[3 * r + 1] * x1 + R[3 * r + 2] * x2 + pose[BP.origin + r]
+    for c in range(3):
+        j0, j1, j2 = J[0, c], J[1, c], J[2, c]
+        for r in range(3):
+            J[r, c] = R[3 * r] * j0 + R[3 * r + 1] * j1 + R[3 * r + 2] * j2
+
+
 @njit(cache=True, nogil=True)
 def tick_into(q, F, p, x, J, tau):
     """The per-tick kinematics of the servo loop: eqs. 2, 15 and 19 on preallocated arrays."""

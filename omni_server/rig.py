@@ -21,18 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import BaseConfig, Config, DeviceEntry
+from .config import Config, DeviceEntry
 from .errors import ConfigError, OmniError
 from .server import Server
 
-#: The sinks that serve several devices so far: the others are one device's (README, "Several devices").
-SERVING_SEVERAL = ("zenoh", "foxglove", "ros2")
-
-
 def device_config(config: Config, entry: DeviceEntry) -> Config:
-    """The configuration of one device of ``config``: its own device and driver tables and its
-    name in the zenoh keys; the rest (servo, scene, control, ...) is every device's."""
-    return replace(config, device=entry.device, driver=entry.driver, zenoh=replace(config.zenoh, device=entry.name), devices=())
+    """The configuration of one device of ``config``: its own device and driver tables, base pose,
+    scene if it has one, and its name in the zenoh keys; the rest (servo, control, ...) is every
+    device's."""
+    scene = replace(config.scene, path=entry.scene) if entry.scene else config.scene
+    return replace(config, device=entry.device, driver=entry.driver, base=entry.base, scene=scene,
+                   zenoh=replace(config.zenoh, device=entry.name), devices=())  # fmt: skip
 
 
 def fault_groups(entries: tuple[DeviceEntry, ...]) -> np.ndarray:
@@ -41,22 +40,28 @@ def fault_groups(entries: tuple[DeviceEntry, ...]) -> np.ndarray:
     return np.array([ids.setdefault(e.group or f"/{e.name}", len(ids)) for e in entries], dtype=np.int64)
 
 
+#: The keys of a device's own tables: an error in one names the device's (``devices.left.driver...``).
+OWN_KEYS = ("device.", "driver.", "base.")
+
+
+def _server(config: Config, entry: DeviceEntry, config_dir: Path | None, several: bool) -> Server:
+    try:
+        return Server(device_config(config, entry), config_dir=config_dir)
+    except ConfigError as e:
+        if several and e.key.startswith(OWN_KEYS):
+            raise ConfigError(e.source, f"devices.{entry.name}.{e.key}", e.reason) from None
+        raise
+
+
 class Rig:
     """Servers for the devices of ``config`` (``Config.device_entries``), led by the first."""
 
-    def __init__(self, config: Config, *, config_dir: Path | None = None, sinks: tuple[str, ...] = (), servers: list[Server] | None = None):
+    def __init__(self, config: Config, *, config_dir: Path | None = None, servers: list[Server] | None = None):
         """``servers``: the devices' servers made already (a benchmark's, with drivers of its own),
         one per device of ``config``, in its order."""
         entries = config.device_entries()
-        for e in entries:
-            if e.base != BaseConfig():
-                key = f"devices.{e.name}.base"
-                raise ConfigError("config", key, "a base pose is checked but not yet applied by this version: leave it out")
-        for name in sinks:
-            if name not in SERVING_SEVERAL and len(entries) > 1:
-                raise ConfigError("config", name, f"serves one device in this version; with several, only {', '.join(SERVING_SEVERAL)}")
         self.names = [e.name for e in entries]
-        self.servers = servers or [Server(device_config(config, e), config_dir=config_dir) for e in entries]
+        self.servers = servers or [_server(config, e, config_dir, several=len(entries) > 1) for e in entries]
         self.leader, self.followers = self.servers[0], self.servers[1:]
         self.leader.lead(self.followers, fault_groups(entries))
         self.failed: OmniError | None = None

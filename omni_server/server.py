@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numba
+import numpy as np
 
 from . import kinematics as kin
 from . import outcome
@@ -73,6 +74,7 @@ class Server(ServerCommands):
         self.scene = scene if scene is not None else load_scene(resolve(config.scene.path, config_dir), config.device, self.scene_limits)
         self.driver = driver if driver is not None else driver_class(config.driver.kind).from_config(config, self.scene)
         self.arm, self.placement = config.device.arm, Placement(c)
+        self.base_pose = config.base.pose()  # where the device sits in the scene (kinematics.BASE_POSE)
         self.servo_cpu = self.placement.cpu
         # The device's own limits join the configuration's once it is open (``_open_device``).
         self.params = assemble(config, self.driver.device_info(), pinned=self.servo_cpu is not None)
@@ -99,6 +101,7 @@ class Server(ServerCommands):
         self.failed: OmniError | None = None  # the failure that stopped the run, if one did
         self._followers: list[Server] = []  # servers of other devices whose loops this one's runs (lead)
         self._groups = None
+        self.several = False  # one of several devices of one loop (lead): shown under its name
         self.zenoh_session = None  # a session to share, set by a rig: the leading device's bridge's
         self.view_server = None  # the same for the Foxglove view (transport/foxglove.py ViewServer)
 
@@ -118,16 +121,17 @@ class Server(ServerCommands):
 
     def _args(self) -> L.LoopArgs:
         geometry = Geometry(self.exchange.shared, self.exchange.private, self.arena.slots, every_object(self.exchange.max_objects))
-        servo = L.Servo(self.driver.io, self.arm.params, self.control, self.safety, self.loop_state)
+        servo = L.Servo(self.driver.io, self.arm.params, self.base_pose, self.control, self.safety, self.loop_state)
         return L.LoopArgs(servo, self.feedback, geometry, self.ring.arrays)
 
     def lead(self, followers: list["Server"], groups) -> None:
         """Run the loops of ``followers`` (servers of other devices, ``follow``-started) in this
         one's servo loop (loop.run_rig), with ``groups`` (n,) int64 the fault group of each device,
-        this one first (rig.py)."""
-        if self.driver.owns_clock:
-            raise ConfigError("config", "devices", f"the {self.driver.name} driver keeps its own clock: it runs one device in this version")
+        this one first (rig.py). A driver that keeps its own clock runs them all in its
+        scheduler's one callback instead."""
         self._followers, self._groups = followers, groups
+        for server in self.devices():
+            server.several = len(followers) > 0
 
     def follow(self, duration_s: float | None = None) -> None:
         """Start as a follower: open the device and start every thread but the loop, which the
@@ -142,15 +146,19 @@ class Server(ServerCommands):
     def _run_loop(self) -> int:
         """The loop, on the servo thread: on the device's own clock or the loop's, with the
         devices it leads; the ticks run."""
+        if self.driver.owns_clock:
+            groups = self._groups if self._followers else np.zeros(1, dtype=np.int64)
+            return self.driver.run_scheduled([(s.driver, ScheduledLoop(s._args())) for s in self.devices()], groups)
         if self._followers:
             return L.run_rig(self._rig(), self._groups)
-        args = self._args()
-        return self.driver.run_scheduled(ScheduledLoop(args)) if self.driver.owns_clock else L.run_loop(args)
+        return L.run_loop(self._args())
 
     def compile(self) -> float:
         """Compile (or load from cache) the loop for these arguments; returns the seconds it took."""
         t0 = time.perf_counter()
-        if self._followers:
+        if self.driver.owns_clock:
+            pass  # its scheduler's callback and the loop's tick are compiled (cfuncs) on import
+        elif self._followers:
             L.run_rig.compile((numba.typeof(self._rig()), numba.typeof(self._groups)))
         else:
             L.run_loop.compile((numba.typeof(self._args()),))
@@ -189,7 +197,7 @@ class Server(ServerCommands):
         self.driver.open()
         self.params.hold_to(self.driver.device_info())
         self.feed.hold_materials_to(*self.params.material_limits)
-        self.start_tip = kin.forward(self.driver.initial_q(), self.arm)  # (3,) m, kept in recordings
+        self.start_tip = kin.to_scene(self.base_pose, kin.forward(self.driver.initial_q(), self.arm))  # (3,) m, kept in recordings
         self.feedback.f8[FB.tip : FB.tip + 3] = self.feedback.f8[FB.proxy : FB.proxy + 3] = self.start_tip
 
     def _stop_loop(self) -> None:
@@ -217,6 +225,10 @@ class Server(ServerCommands):
         self.lifecycle.shutdown()
         return self.summary()
 
+
+    def devices(self) -> list["Server"]:
+        """The servers of the devices this one's loop runs: itself, then those it leads."""
+        return [self, *self._followers]
 
     def parts(self) -> list["Server"]:
         """The servers of the devices run: this one (a rig.Rig has several)."""

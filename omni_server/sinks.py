@@ -60,6 +60,9 @@ class Entry:
     announce: Callable[[Any, Config], str | None] | None = None
     #: Its part of the command's summary, under its name, once the command is over: ``report(sink)``.
     report: Callable[[Any], dict] | None = None
+    #: With several devices, one for each (True), or one made for the first that serves them all
+    #: (False: the recorder, one file).
+    every_device: bool = True
 
     def __post_init__(self):
         if not self.commands <= set(COMMANDS) or self.attach not in (FEEDER, SERVICE):
@@ -103,7 +106,8 @@ def _record_path(config: Config, args) -> dict:
 def _recorded(recorder) -> dict:
     """What the recorder wrote, for the run's summary."""
     size = recorder.path.stat().st_size if recorder.path.is_file() else 0
-    return {"path": str(recorder.path), "ticks": recorder.ticks, "bytes": size}
+    out = {"path": str(recorder.path), "ticks": recorder.ticks, "bytes": size}
+    return out | ({"ticks_by_device": recorder.ticks_by_device} if recorder.ticks_by_device else {})
 
 
 SINKS: dict[str, Entry] = {
@@ -124,7 +128,7 @@ SINKS: dict[str, Entry] = {
     ),
     "recording": Entry(
         "omni_server.recording.writer:Recorder", frozenset({"run"}), settings=RecordingConfig, attach=SERVICE,
-        enabled=lambda config, args: args.record is not None, arguments=_record_path, report=_recorded,
+        enabled=lambda config, args: args.record is not None, arguments=_record_path, report=_recorded, every_device=False,
     ),
 }  # fmt: skip
 

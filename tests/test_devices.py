@@ -3,6 +3,7 @@
 
 import dataclasses
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -10,11 +11,18 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from omni_server import faults
+from omni_server import kinematics as kin
 from omni_server.config import Config, config_from_table, load_config
 from omni_server.drivers.sim import SimDriver
 from omni_server.errors import ConfigError
+from omni_server.recording.reader import RecordingError, read
+from omni_server.recording.resim import Resimulation, compare, recorded_config
+from omni_server.scene import load_scene_text
 from omni_server.server import Server
 from omni_server.servo import loop as L
 
@@ -55,15 +63,33 @@ def test_device_tables_take_the_keys_of_device_and_driver_over_the_configs_own(t
     assert config_from_table(json.loads(json.dumps(dataclasses.asdict(config))), "<recording>") == config
 
 
-def test_what_several_devices_cannot_have_yet_is_refused_in_one_line(tmp_path):
+def test_a_device_that_cannot_reach_its_scene_is_named_and_one_base_for_several_is_refused(tmp_path):
     (tmp_path / "two.toml").write_text(TWO)
     r = run_cli("--config", tmp_path / "two.toml", "run", "--duration", "1", "--set", "zenoh.enabled=false")
     assert r.returncode == 3 and r.stderr.strip().splitlines() == [
-        "omni-server: error: config: devices.left.base: a base pose is checked but not yet applied by this version: leave it out"], r.stderr
-    (tmp_path / "two.toml").write_text("[devices.left]\n[devices.right]\n")
-    r = run_cli("--config", tmp_path / "two.toml", "run", "--duration", "1", "--record", tmp_path / "r.mcap", "--set", "zenoh.enabled=false")
+        "omni-server: error: scene: devices.left.driver.sim.script: no reachable start point above scene 'default'"], r.stderr
+    (tmp_path / "two.toml").write_text("[base]\nyaw = 1.0\n[devices.left]\n[devices.right]\n")
+    r = run_cli("--config", tmp_path / "two.toml", "run", "--duration", "1", "--set", "zenoh.enabled=false")
     assert r.returncode == 3 and r.stderr.strip().splitlines() == [
-        "omni-server: error: config: recording: serves one device in this version; with several, only zenoh, foxglove, ros2"], r.stderr
+        f"omni-server: error: {tmp_path / 'two.toml'}: base: places the one device: with [devices], each has its own [devices.<name>.base]"], r.stderr
+
+
+@settings(max_examples=200, deadline=None)
+@given(yaw=st.floats(-2 * math.pi, 2 * math.pi), origin=arrays(np.float64, 3, elements=st.floats(-2.0, 2.0)),
+       q=arrays(np.float64, 3, elements=st.floats(-0.9, 0.9)), f=arrays(np.float64, 3, elements=st.floats(-3.3, 3.3)))
+def test_a_base_pose_places_the_tip_and_a_scene_force_gives_the_torques_of_the_same_force_in_the_base_frame(yaw, origin, q, f):
+    arm = Config().device.arm
+    pose = kin.base_pose(origin, yaw)
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about Y, the scene's up
+    x, J = kin.forward(q, arm), kin.jacobian(q, arm)
+    xs, Js = x.copy(), J.copy()
+    kin.to_scene_into(pose, xs, Js)
+    assert np.allclose(xs, R @ x + origin, atol=1e-12) and np.allclose(kin.to_base(pose, xs), x, atol=1e-12)
+    assert np.allclose(kin.to_scene(pose, x), xs, atol=1e-15)
+    # eq. 19 in the scene's frame: J_s^T F_s = J^T (R^T F_s), the torques of the force the base feels
+    assert np.allclose(Js.T @ f, J.T @ (R.T @ f), atol=1e-12)
+    assert abs(np.linalg.det(Js)) == pytest.approx(abs(np.linalg.det(J)), rel=1e-9, abs=1e-15)
 
 
 def test_without_device_tables_the_server_owns_one_device_named_as_before():
@@ -104,13 +130,15 @@ SECONDS = 3.2
 FAULT_AT = 2300  # the hand presses the wall with its full 1 N by tick 2000
 
 
-def rig(scripts: list[str], groups: list[int], **faults_at):
-    """Devices on one wall, each a sim with its own script, run by ``run_rig`` for SECONDS on this
-    thread; the first gets ``faults_at`` (SimDriver's nan_tick, ...). Returns each one's records."""
+def rig(scripts: list[str], groups: list[int], scenes=None, bases=None, **faults_at):
+    """Devices on one wall (or each on its scene of ``scenes``, its base at its (position, yaw)
+    of ``bases``), each a sim with its own script, run by ``run_rig`` for SECONDS on this thread;
+    the first gets ``faults_at`` (SimDriver's nan_tick, ...). Returns each one's records."""
     servers = []
     for i, script in enumerate(scripts):
-        config = load_config(None, ["zenoh.enabled=false", "servo.edge_timeout_ms=0", f"driver.sim.script={script!r}"])
-        scene = wall(500.0)
+        placed = [f"base.position={list(bases[i][0])}", f"base.yaw={bases[i][1]!r}"] if bases else []
+        config = load_config(None, ["zenoh.enabled=false", "servo.edge_timeout_ms=0", f"driver.sim.script={script!r}", *placed])
+        scene = scenes[i] if scenes else wall(500.0)
         base = SimDriver.from_config(config, scene)
         driver = SimDriver(config.device.arm, base.table, base.initial_q(), **(faults_at if i == 0 else {}))
         server = Server(config, scene=scene, driver=driver)
@@ -152,6 +180,38 @@ def test_a_fault_on_one_device_zeroes_its_force_and_its_groups_only(together):
         assert force_n(second[FAULT_AT : FAULT_AT + 500]).min() > 0.5, "the other hand goes on"
 
 
+BOX = """
+[[object]]
+name = "box"
+type = "box"
+position = {position}
+rpy = [0.0, {yaw!r}, 0.0]
+size = [0.04, 0.04, 0.02]
+[object.material]
+stiffness = 500.0
+"""
+
+
+def test_a_device_placed_by_its_base_pose_feels_its_scene_as_one_at_the_origin_feels_the_same_scene_unmoved():
+    """The second device's base and its box are moved by one pose: in its own frame it meets
+    what the first meets, so it moves and pushes the same, its tip and force in the scene's frame
+    moved and turned with it (the sim's hand, planned in the scene, moves in the base's frame)."""
+    position, yaw = (0.3, 0.02, -0.4), math.pi / 2
+    pose = kin.base_pose(position, yaw)
+    box = np.array([0.0, -0.05, -0.02])
+    scenes = [load_scene_text(BOX.format(position=box.tolist(), yaw=0.0), "<a>", ROOT),
+              load_scene_text(BOX.format(position=kin.to_scene(pose, box).tolist(), yaw=yaw), "<b>", ROOT)]
+    here, there = rig(["press", "press"], [0, 1], scenes=scenes, bases=[((0.0, 0.0, 0.0), 0.0), (position, yaw)])
+    n = min(len(here), len(there))
+    here, there = here[:n], there[:n]
+    R = pose[kin.BP.rotation : kin.BP.rotation + 9].reshape(3, 3)
+    assert force_n(here[2000:2900]).min() > 0.5 and np.all(there[2000:2900]["flags"] & faults.CONTACT), "both press their box"
+    assert np.allclose(there["q"], here["q"], atol=1e-9) and np.allclose(there["tau"], here["tau"], atol=1e-9)
+    assert np.allclose(there["x"], kin.to_scene(pose, here["x"]), atol=1e-9), "its tip, in the scene"
+    assert np.allclose(there["force"], here["force"] @ R.T, atol=1e-9), "its force, in the scene's axes"
+    assert np.allclose(there["proxy"], kin.to_scene(pose, here["proxy"]), atol=1e-9)
+
+
 # --- a live run of two devices ------------------------------------------------------------------
 
 DEVICE_SUBSCRIBER = """
@@ -172,8 +232,10 @@ with Client(sys.argv[1], device=sys.argv[2]) as c:
 def test_two_devices_in_one_run_each_under_its_own_keys_every_tick_delivered_and_forces_apart(tmp_path):
     port = free_port()
     (tmp_path / "two.toml").write_text(f'[zenoh]\nlisten = ["{endpoint(port)}"]\n\n[scene]\npath = "{ROOT / "scenes" / "default.toml"}"\n\n'
-                                       '[devices.left.driver.sim]\nscript = "press"\n\n[devices.right.driver.sim]\nscript = "idle"\n')  # fmt: skip
-    proc = subprocess.Popen(cli_command("--config", tmp_path / "two.toml", "run", "--duration", "60"), stdout=subprocess.PIPE,
+                                       '[devices.left.driver.sim]\nscript = "press"\n\n[devices.right.driver.sim]\nscript = "idle"\n'
+                                       '[devices.right.base]\nposition = [0.01, 0.0, 0.0]\nyaw = 0.3\n')  # the right one placed  # fmt: skip
+    recording = tmp_path / "two.mcap"
+    proc = subprocess.Popen(cli_command("--config", tmp_path / "two.toml", "run", "--duration", "60", "--record", recording), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     subs = {name: spawn_python(DEVICE_SUBSCRIBER, endpoint(port), name, tmp_path / f"{name}.npy") for name in ("left", "right")}
     try:
@@ -205,6 +267,39 @@ def test_two_devices_in_one_run_each_under_its_own_keys_every_tick_delivered_and
         assert len(states) > 3000 and np.all(np.diff(states["tick"]) == 1), f"{name}: every tick, in order"
     assert np.linalg.norm(got["left"]["force"], axis=1).max() > 0.9, "the left hand presses the box"
     assert np.linalg.norm(got["right"]["force"], axis=1).max() == 0.0, "the right one, idle, feels nothing"
+    check_two_device_recording(recording, stats, json.loads(out.split("loop stats: ")[1].splitlines()[0])["recording"])
+
+
+def check_two_device_recording(path, stats, summary):
+    """One file, each device's channels under its name; each device reads back whole, on its
+    own, and re-simulates bit for bit."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        # ROS 2 tools read it: every device's frames hang from the scene's, apart.
+        transforms = [t for *_, msg in reader.iter_decoded_messages(topics=["/tf"]) for t in msg.transforms]
+    frames = {(t.header.frame_id, t.child_frame_id) for t in transforms}
+    right = {(t.transform.translation.x, t.transform.rotation.y, t.transform.rotation.w) for t in transforms if t.child_frame_id == "right/base"}
+    assert right == {(0.01, math.sin(0.15), math.cos(0.15))}, "where its base pose puts it"
+    per_device = {"ticks", "joint_states", "pose", "wrench", "haptics", "scene"}
+    assert topics == {f"/{n}/{t}" for n in ("left", "right") for t in per_device} | {"/tf", "/rosout"}, topics
+    with pytest.raises(RecordingError, match=r"holds 2 devices \(left, right\): choose one with --device"):
+        read(path)
+    assert summary["ticks_by_device"] == {name: stats[name]["ticks"] for name in ("left", "right")}
+    for name in ("left", "right"):
+        records, _, metadata = read(path, name)
+        assert len(records) == stats[name]["ticks"] and np.array_equal(records["tick"], np.arange(len(records)))
+        assert recorded_config(metadata, str(path)).zenoh.device == name
+        resim = Resimulation(path, device=name)
+        assert compare(records, resim.run())["bit_exact"], f"{name} re-simulates bit for bit"
+    pressed = np.linalg.norm(read(path, "left")[0]["force"], axis=1).max()
+    assert pressed > 0.9 and np.linalg.norm(read(path, "right")[0]["force"], axis=1).max() == 0.0
+    assert frames == {("world", f"{n}/{child}") for n in ("left", "right") for child in ("tip", "proxy", "base")}, frames
+    info = json.loads(run_cli("info", path).stdout)
+    assert set(info["devices"]) == {"left", "right"} and info["devices"]["left"]["ticks"] == stats["left"]["ticks"]
 
 
 ROS_COUNTER = """

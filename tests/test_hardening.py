@@ -75,7 +75,7 @@ class FailingClockDriver:
 
         driver = SimDriver.from_config(config, scene)
 
-        def run_scheduled(loop):
+        def run_scheduled(*rig):
             raise DriverError("HD_TIMER_ERROR", "the scheduler did not start")
 
         driver.owns_clock, driver.run_scheduled = True, run_scheduled

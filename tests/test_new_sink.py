@@ -128,7 +128,7 @@ def test_the_table_gives_the_config_its_sections_and_each_command_its_rows():
 class Made:
     """Stands in for every factory: a sink holding what it was made with."""
 
-    port, ticks, owns_server = 8800, 0, True
+    port, ticks, owns_server, ticks_by_device = 8800, 0, True, {}
 
     def __init__(self, host, **arguments):
         self.host = host

@@ -14,7 +14,7 @@ import pytest
 
 from omni_server import faults
 from omni_server import kinematics as kin
-from omni_server.config import load_config
+from omni_server.config import config_from_table, load_config
 from omni_server.drivers.openhaptics import HD_CALIBRATION_NEEDS_UPDATE, OpenHapticsDriver, find_library
 from omni_server.errors import ConfigError, DriverError
 from omni_server.recording.reader import read
@@ -29,7 +29,7 @@ from omni_server.transport import wire
 
 from .conftest import ROOT, run_cli
 from .test_servo import run as run_servo
-from .test_servo import REMOTE_WALL, wall
+from .test_servo import REMOTE_WALL, WALL, wall
 
 #: Tip about 2 mm above the wall's top (y = -0.03 m); the thigh swings it 3.6 mm into it and out.
 MOTION = ([0.0, 0.6, 0.29], [0.0, 0.05, 0.0], 0.5)
@@ -243,3 +243,48 @@ def test_without_a_measured_orientation_the_pose_says_so():
     records["orientation"] = records["gimbal"] = np.nan
     records["orientation"][1] = [1.0, 0.0, 0.0, 0.0]
     assert (wire.poses(records)["flags"] & wire.FLAG_ORIENTATION).tolist() == [0, wire.FLAG_ORIENTATION, 0]
+
+
+def test_two_devices_run_in_the_schedulers_one_callback_each_in_its_own_frame_with_its_own_force(libhd, stub, tmp_path):
+    """Two devices opened by their names, ticked in one HD callback: each made current for its
+    own frame (the stand-in refuses a frame of another), reading its own angles and buttons and
+    getting its own torques; an HD error on one zeroes its force and stops it, the other goes on."""
+    from omni_server.drivers import openhaptics
+    from omni_server.rig import Rig
+    from omni_server.servo import scheduled
+
+    assert (openhaptics.TICK_DONE, openhaptics.TICK_SPREAD) == (scheduled.TICK_DONE, scheduled.TICK_SPREAD)
+    (tmp_path / "wall.toml").write_text(WALL.format(k=500.0))
+    for k in (0, 1):  # both press the wall; each shows its own buttons
+        stub.stub_select(k)
+        stub.stub_set_motion((ctypes.c_double * 3)(*MOTION[0]), (ctypes.c_double * 3)(*MOTION[1]), ctypes.c_double(MOTION[2]))
+        stub.stub_set_buttons(k + 1)
+    at = 1700
+    stub.stub_select(0)  # the first opened: the rig opens its followers first, so "right"
+    stub.stub_inject_error(ctypes.c_long(at), ctypes.c_uint(HD_EXCEEDED_MAX_FORCE))
+    devices = {name: {"driver": {"kind": "openhaptics", "openhaptics": {"library": str(libhd), "device_name": name}}} for name in ("left", "right")}
+    config = config_from_table({"zenoh": {"enabled": False}, "scene": {"path": str(tmp_path / "wall.toml")}, "devices": devices}, "<two>")
+    rig = Rig(config)
+    rig.start(duration_s=3.0)
+    assert rig.wait(60.0)
+    summary = rig.stop()["devices"]
+    slots = {}
+    for k in (0, 1):
+        stub.stub_select(k)
+        slots[stub.stub_device_name().decode()] = (k, torques_written(stub))
+    assert set(slots) == {"left", "right"} and slots["right"][0] == 0
+    records = {name: s.ring.records[: s.ring.head[0]] for name, s in zip(rig.names, rig.servers)}
+    for name, recs in records.items():
+        k, (written, frames) = slots[name]
+        assert np.all(recs["buttons"] == k + 1), f"{name} reads its own device"
+        assert len(written) == len(recs) and np.array_equal(frames, recs["tick"]) and np.array_equal(written, 1e3 * recs["tau"])
+        assert not np.any(recs["flags"] & faults.MODEL_MISMATCH)
+    left, right = records["left"], records["right"]
+    failed = right[right["tick"] == at][0]
+    assert failed["flags"] & faults.DRIVER_ERROR and np.all(failed["force"] == 0), "the error zeroes its own device's force"
+    assert len(right) < 2000 and summary["right"]["exit"] == "stop requested"
+    assert summary["left"]["ticks"] >= 3000 and summary["left"]["exit"] == "duration reached"
+    assert np.linalg.norm(left["force"][at : at + 1000], axis=1).max() > 0.5 and not np.any(left["flags"] & faults.GROUP), "the other goes on"
+    error = rig.servers[1].driver.take_error()
+    assert error.code == "HD_EXCEEDED_MAX_FORCE" and rig.take_error() is not None
+    assert not stub.stub_running() and not stub.stub_force_enabled()

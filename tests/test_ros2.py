@@ -74,6 +74,8 @@ def test_a_gid_and_an_attachment_are_an_rmw_zenoh_talkers():
 # --- 2. CDR: the templates against rosbags, byte for byte ----------------------------------------
 
 FRAMES = Frames("/omni0")
+#: A device placed in the scene by a base pose: its tip and proxy hang from ``world``, and so does its base.
+PLACED = Frames("/left", ((0.1, 0.2, -0.3), 0.7))
 STORE = get_typestore(Stores.ROS2_HUMBLE)  # the display's own store: its messages, one at a time
 
 values = st.floats(allow_nan=True, allow_infinity=True, width=64)
@@ -88,37 +90,35 @@ def records(n):
                      arrays(np.int64, n, elements=st.integers(0, 2**31 * 10**9 - 1)))  # int32 seconds: until 2038  # fmt: skip
 
 
-def display_message(name: str, rec, t_ns: int):
-    """What recording/ros2.py builds for ``name``, in the node's frames."""
+def display_message(name: str, rec, t_ns: int, frames: Frames):
+    """What recording/ros2.py builds for ``name``, in the node's frames (its wrench in the scene's
+    frame, where a recording's is at the tip)."""
     T = STORE.types
-    header = lambda frame: T["std_msgs/msg/Header"](stamp=display._time(t_ns), frame_id=frame)  # noqa: E731
     if name == "joint_states":
         return display.joint_states(t_ns, rec)
     if name == "pose":
-        m = display.pose(t_ns, rec)
-        return T["geometry_msgs/msg/PoseStamped"](header=header(FRAMES.base), pose=m.pose)
+        return display.pose(t_ns, rec, frames)
     if name == "wrench":
-        return T["geometry_msgs/msg/WrenchStamped"](header=header(FRAMES.base), wrench=display.wrench(t_ns, rec).wrench)
+        header = T["std_msgs/msg/Header"](stamp=display._time(t_ns), frame_id=frames.scene)
+        return T["geometry_msgs/msg/WrenchStamped"](header=header, wrench=display.wrench(t_ns, rec).wrench)
     if name == "tf":
-        m = display.frame_transforms(t_ns, rec)
-        for tr, child in zip(m.transforms, (FRAMES.tip, FRAMES.proxy)):
-            tr.header.frame_id, tr.child_frame_id = FRAMES.base, child
-        return m
+        return display.frame_transforms(t_ns, rec, frames)
     raise AssertionError(name)
 
 
+@pytest.mark.parametrize("frames", [FRAMES, PLACED], ids=["at the origin", "placed"])
 @settings(max_examples=40, deadline=None)
-@given(records(3))
-def test_each_template_is_the_generic_serializers_message_byte_for_byte(batch):
+@given(batch=records(3))
+def test_each_template_is_the_generic_serializers_message_byte_for_byte(frames, batch):
     fields, buttons, t_ns = batch
     rec = np.zeros(len(t_ns), dtype=TICK_DTYPE)
     for f, v in fields.items():
         rec[f] = v
     rec["buttons"] = buttons
-    made = Messages(templates(FRAMES)).payloads(rec, t_ns)
+    made = Messages(templates(frames)).payloads(rec, t_ns)
     for name in ("joint_states", "pose", "wrench", "tf"):
         for i in range(len(rec)):
-            assert made[name][i] == display.serialize(display_message(name, rec[i], int(t_ns[i]))), (name, i)
+            assert made[name][i] == display.serialize(display_message(name, rec[i], int(t_ns[i]), frames)), (name, i)
     grey_white = [(m[4:8], m[8:12]) for m in made["button"]]
     assert grey_white == [((b & 1).to_bytes(4, "little"), (b >> 1 & 1).to_bytes(4, "little")) for b in buttons.tolist()]
 

@@ -442,20 +442,37 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.2g}"
 
 
-def analyze(path: str | Path, out_dir: str | Path) -> dict:
+def in_base_frame(records: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """``records`` (tick records, their tip, proxy, force and normal in the scene's frame) with
+    those in the base frame of a device whose base has ``pose`` (kinematics.BASE_POSE), where the
+    paper's models hold."""
+    out = records.copy()
+    R = pose[kin.BP.rotation : kin.BP.rotation + 9].reshape(3, 3)
+    for field in ("x", "proxy"):
+        out[field] = kin.to_base(pose, records[field])
+    for field in ("xdot", "force", "normal"):
+        out[field] = records[field] @ R
+    return out
+
+
+def analyze(path: str | Path, out_dir: str | Path, device_name: str | None = None) -> dict:
     """Read a recording, write its figures and ``summary.json`` into ``out_dir``; returns the summary.
 
     The arm comes from the recorded config, the scene from the recorded scene text (its meshes
-    are looked up next to the scene's recorded path). A scene that no longer loads is left out of
+    are looked up next to the scene's recorded path). ``device_name``: which device of a recording
+    of several. A device placed in the scene by a base pose is analysed in its own frame. A scene that no longer loads is left out of
     the trajectory figure and its error is kept in the summary as "scene_error".
     """
     # MCAP and trimesh/FCL load only when a file is analysed, not for ``summarize``.
     from ..recording.reader import read
     from ..recording.resim import recorded_config, recorded_scene
 
-    records, _, metadata = read(path)
+    records, _, metadata = read(path, device_name)
     config = recorded_config(metadata, str(path))
     device = config.device
+    placed = config.base != type(config.base)()
+    if placed:  # the models, and so the figures, are the device's own frame's
+        records = in_base_frame(records, config.base.pose())
     time_base = "tick" if config.driver.kind == "sim" else "t_ns"
     summary = summarize(records, device.arm, config.servo.rate_hz, time_base)
     summary["file"] = str(path)
@@ -464,6 +481,9 @@ def analyze(path: str | Path, out_dir: str | Path) -> dict:
         summary["scene"] = scene.name
     except SceneError as e:
         scene, summary["scene_error"] = None, str(e)
+    if placed:
+        summary["frame"] = "the device's base frame: the scene, in its own, is left out of the figures"
+        scene = None
     out_dir = Path(out_dir)
     written = figures(records, scene, device.arm, out_dir, summary)
     summary["figures"] = [p.name for p in written]

@@ -29,6 +29,7 @@ from llvmlite import ir
 from numba import carray, cfunc, njit, types
 from numba.extending import intrinsic
 
+from .. import faults
 from ..device import DeviceInfo
 from ..errors import DriverError
 from . import openhaptics_kernels as K
@@ -223,24 +224,34 @@ def _call_error(typingctx, fn):
     return types.int64(types.int64), codegen
 
 
-# The user-data table: HD function addresses, the device handle, this driver's state and buttons
-# buffer, and the loop's tick (servo/scheduled.py) with its own table.
-F_BEGIN, F_END, F_GET_DOUBLES, F_GET_INTS, F_SET_DOUBLES, F_ERROR, T_HANDLE, T_STATE, T_BUTTONS, T_TICK, T_TICK_USER = range(11)
-N_TABLE = 11
+# The user-data table: HD function addresses and the loop's tick (servo/scheduled.py), then each
+# device's handle, this driver's state and buttons buffer, the tick's own table and the device's
+# fault group. One callback serves every device, each in its own frame, as OpenHaptics runs
+# several devices.
+F_BEGIN, F_END, F_GET_DOUBLES, F_GET_INTS, F_SET_DOUBLES, F_ERROR, F_MAKE_CURRENT, T_TICK, T_DEVICES = range(9)
+D_HANDLE, D_STATE, D_BUTTONS, D_TICK_USER, D_GROUP = range(5)
+T_FIRST = 9  # the first device's entry
+DEVICE = 5  # words per device
+MAX_DEVICES = 8
+N_TABLE = T_FIRST + DEVICE * MAX_DEVICES
+#: What the loop's tick returns (servo/scheduled.py TICK_DONE, TICK_SPREAD): this module never
+#: imports the servo.
+TICK_DONE, TICK_SPREAD = 1, 2
+GROUP = faults.GROUP
 
 
 @intrinsic
-def _call_tick(typingctx, fn, user, stop):
-    """uint32 fn(void *user, int64 stop), fn an int64 address: the loop's tick."""
+def _call_tick(typingctx, fn, user, stop, imposed):
+    """uint32 fn(void *user, int64 stop, int64 imposed), fn an int64 address: the loop's tick."""
 
     def codegen(context, builder, sig, args):
         i8p = ir.IntType(8).as_pointer()
-        fnty = ir.FunctionType(ir.IntType(32), [i8p, ir.IntType(64)])
+        fnty = ir.FunctionType(ir.IntType(32), [i8p, ir.IntType(64), ir.IntType(64)])
         f = builder.inttoptr(args[0], fnty.as_pointer())
-        done = builder.call(f, [builder.inttoptr(args[1], i8p), args[2]])
+        done = builder.call(f, [builder.inttoptr(args[1], i8p), args[2], args[3]])
         return builder.zext(done, ir.IntType(64))
 
-    return types.int64(types.int64, types.int64, types.int64), codegen
+    return types.int64(types.int64, types.int64, types.int64, types.int64), codegen
 
 
 @njit(cache=True, nogil=True)
@@ -261,35 +272,64 @@ def _take_error(t, dstate, tick):
     return first
 
 
-@cfunc(types.uint32(types.voidptr), nogil=True, cache=True)
-def servo_callback(user):
-    """One servo tick inside one HD frame (see the module docstring)."""
-    t = carray(user, (N_TABLE,), np.int64)
-    dstate = carray(_pointer(t[T_STATE]), (K.N_STATE,), np.float64)
-    buttons = carray(_pointer(t[T_BUTTONS]), (1,), np.int32)
-    handle, base = t[T_HANDLE], t[T_STATE]
+@njit(cache=True, nogil=True)
+def _device_frame(t, d, imposed):
+    """One device's servo tick inside its own HD frame: ``d`` its entry in the table ``t``;
+    ``imposed`` the loop tick's outside faults. Returns the tick's TICK_* bits."""
+    dstate = carray(_pointer(t[d + D_STATE]), (K.N_STATE,), np.float64)
+    buttons = carray(_pointer(t[d + D_BUTTONS]), (1,), np.int32)
+    handle, base = t[d + D_HANDLE], t[d + D_STATE]
     tick = int(dstate[K.S.frames])
 
+    _call_uint(t[F_MAKE_CURRENT], handle)  # the get and set calls below are the current device's
     _call_uint(t[F_BEGIN], handle)
     _call_uint_ptr(t[F_GET_DOUBLES], HD_CURRENT_JOINT_ANGLES, base + 8 * K.S.q)
     _call_uint_ptr(t[F_GET_DOUBLES], HD_CURRENT_GIMBAL_ANGLES, base + 8 * K.S.gimbal)
     _call_uint_ptr(t[F_GET_DOUBLES], HD_CURRENT_POSITION, base + 8 * K.S.position)
     _call_uint_ptr(t[F_GET_DOUBLES], HD_CURRENT_TRANSFORM, base + 8 * K.S.transform)
-    _call_uint_ptr(t[F_GET_INTS], HD_CURRENT_BUTTONS, t[T_BUTTONS])
+    _call_uint_ptr(t[F_GET_INTS], HD_CURRENT_BUTTONS, t[d + D_BUTTONS])
     dstate[K.S.buttons] = buttons[0]
     # An error now fails this tick's read: its force is zero; one after the last frame, this one's.
     code = _take_error(t, dstate, tick)
     dstate[K.S.error] = code if code != 0 else dstate[K.S.pending_error]
     dstate[K.S.pending_error] = 0.0
     # An HD error ends the run: zero force now, then a clean stop.
-    done = _call_tick(t[T_TICK], t[T_TICK_USER], 1 if dstate[K.S.error] != 0.0 else 0)
+    result = _call_tick(t[T_TICK], t[d + D_TICK_USER], 1 if dstate[K.S.error] != 0.0 else 0, imposed)
     dstate[K.S.frames] += 1.0
     _call_uint_ptr(t[F_SET_DOUBLES], HD_CURRENT_JOINT_TORQUE, base + 8 * K.S.tau)
     _call_uint(t[F_END], handle)
     late = _take_error(t, dstate, tick)
     if late != 0:
         dstate[K.S.pending_error] = late
-    return HD_CALLBACK_DONE if done else HD_CALLBACK_CONTINUE
+    return result
+
+
+@cfunc(types.uint32(types.voidptr), nogil=True, cache=True)
+def servo_callback(user):
+    """One servo tick of every device, each in its own HD frame, in the table's order (see the
+    module docstring). A fault that zeroed a device's force (TICK_SPREAD) zeroes its group's too:
+    in the same tick for the devices after it, in the next for those before. Done once every
+    device's loop is."""
+    t = carray(user, (N_TABLE,), np.int64)
+    n = t[T_DEVICES]
+    all_done = True
+    for i in range(n):
+        d = T_FIRST + DEVICE * i
+        dstate = carray(_pointer(t[d + D_STATE]), (K.N_STATE,), np.float64)
+        if dstate[K.S.done] != 0.0:
+            continue
+        imposed = 0
+        for j in range(n):
+            e = T_FIRST + DEVICE * j
+            if j != i and t[e + D_GROUP] == t[d + D_GROUP] and carray(_pointer(t[e + D_STATE]), (K.N_STATE,), np.float64)[K.S.spread] != 0.0:
+                imposed = GROUP
+        result = _device_frame(t, d, imposed)
+        dstate[K.S.spread] = 1.0 if result & TICK_SPREAD else 0.0
+        if result & TICK_DONE:
+            dstate[K.S.done] = 1.0
+        else:
+            all_done = False
+    return HD_CALLBACK_DONE if all_done else HD_CALLBACK_CONTINUE
 
 
 class OpenHapticsDriver(Driver):
@@ -343,27 +383,41 @@ class OpenHapticsDriver(Driver):
         hd.hdEnable(HD_FORCE_OUTPUT)
         hd.check("hdEnable(HD_FORCE_OUTPUT)")
 
-    def run_scheduled(self, loop) -> int:
-        """Run ``loop`` (servo/scheduled.py ScheduledLoop: its tick's ``address`` and ``user``
-        table, ``rate_hz``, ``wait()``) inside the HD scheduler until it is done; returns the
-        ticks run."""
-        buttons = np.zeros(1, dtype=np.int32)
+    def run_scheduled(self, rig, groups) -> int:
+        """Run ``rig``, (driver, loop) for each device, this one's first (loop: servo/scheduled.py
+        ScheduledLoop, its tick's ``address`` and ``user`` table, ``rate_hz``, ``wait()``), in one
+        HD scheduler callback until every loop is done; ``groups`` (n,) each device's fault group.
+        Returns this device's ticks."""
+        if len(rig) > MAX_DEVICES:
+            raise DriverError("HD_SCHEDULER_FULL", f"{len(rig)} devices: one callback serves at most {MAX_DEVICES}", "run fewer devices")
         table = np.zeros(N_TABLE, dtype=np.int64)
-        for slot, name in ((F_BEGIN, "hdBeginFrame"), (F_END, "hdEndFrame"), (F_GET_DOUBLES, "hdGetDoublev"),
-                           (F_GET_INTS, "hdGetIntegerv"), (F_SET_DOUBLES, "hdSetDoublev"), (F_ERROR, "hdGetError")):  # fmt: skip
+        for slot, name in ((F_BEGIN, "hdBeginFrame"), (F_END, "hdEndFrame"), (F_GET_DOUBLES, "hdGetDoublev"), (F_GET_INTS, "hdGetIntegerv"),
+                           (F_SET_DOUBLES, "hdSetDoublev"), (F_ERROR, "hdGetError"), (F_MAKE_CURRENT, "hdMakeCurrentDevice")):  # fmt: skip
             table[slot] = self.hd.address(name)
-        table[T_HANDLE], table[T_STATE], table[T_BUTTONS] = self.handle, self.state.ctypes.data, buttons.ctypes.data
-        table[T_TICK], table[T_TICK_USER] = loop.address, loop.user
+        table[T_TICK], table[T_DEVICES] = rig[0][1].address, len(rig)
+        buffers = []
+        for i, (driver, loop) in enumerate(rig):
+            buttons = np.zeros(1, dtype=np.int32)
+            driver.state[K.S.done] = driver.state[K.S.spread] = 0.0
+            d = T_FIRST + DEVICE * i
+            table[d + D_HANDLE], table[d + D_STATE], table[d + D_BUTTONS] = driver.handle, driver.state.ctypes.data, buttons.ctypes.data
+            table[d + D_TICK_USER], table[d + D_GROUP] = loop.user, groups[i]
+            buffers.append(buttons)
         callback = CALLBACK(servo_callback.address)
-        self._keep = [table, buttons, callback, loop]
-        self.hd.hdSetSchedulerRate(int(round(loop.rate_hz)))
+        self._keep = [table, buffers, callback, rig]
+        self.hd.hdSetSchedulerRate(int(round(rig[0][1].rate_hz)))
         self.scheduled = self.hd.hdScheduleAsynchronous(callback, table.ctypes.data, HD_MAX_SCHEDULER_PRIORITY)
         self.hd.hdStartScheduler()
         self.hd.check("hdStartScheduler")
-        return loop.wait()
+        ticks = rig[0][1].wait()
+        for _, loop in rig[1:]:
+            loop.wait()
+        return ticks
 
     def close(self) -> None:
-        """Stop the scheduler (the loop has ramped the force out), unschedule, release."""
+        """Stop the scheduler (the loop has ramped the force out), unschedule, release. Of
+        several devices, the first to close stops the one scheduler; the one that scheduled the
+        callback unschedules it."""
         hd = self.hd
         hd.hdStopScheduler()
         if self.scheduled is not None:

@@ -32,7 +32,9 @@ STATE = Layout("HDState",
                f8("first_error_tick", "the tick of first_error"),
                f8("internal_error", "first_error's internal code"),
                f8("pending_error", "an error seen after the frame closed: it fails the next tick"),
-               f8("frames", "frames served so far: the tick of the next one"))  # fmt: skip
+               f8("frames", "frames served so far: the tick of the next one"),
+               f8("done", "1 once the device's loop is done: its frames stop"),
+               f8("spread", "1: its last tick had a fault that zeroes its group's force"))  # fmt: skip
 S = STATE.at
 N_STATE = STATE.size
 

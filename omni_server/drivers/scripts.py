@@ -30,12 +30,14 @@ def _rows(points, times, buttons=0) -> np.ndarray:
     return out
 
 
-def start_point(scene, arm: kin.Arm) -> np.ndarray:
-    """A reachable point 25 mm above the middle of the scene's objects."""
+def start_point(scene, arm: kin.Arm, pose=None) -> np.ndarray:
+    """A point 25 mm above the middle of the scene's objects (scene frame), reachable by the arm
+    whose base has ``pose`` (kinematics.BASE_POSE; default: at the scene's origin)."""
+    pose = kin.base_pose() if pose is None else pose
     lo, hi = scene.bounds
     p = np.array([0.5 * (lo[0] + hi[0]), hi[1] + 0.025, 0.5 * (lo[2] + hi[2])])
     for drop in np.arange(0.0, 0.1, 0.005):
-        q, ok = kin.inverse((p - [0, drop, 0])[None], arm)
+        q, ok = kin.inverse(kin.to_base(pose, p - [0, drop, 0])[None], arm)
         if ok[0]:
             return p - [0, drop, 0]
     raise ConfigError("scene", "driver.sim.script", f"no reachable start point above scene {scene.name!r}")
@@ -156,10 +158,21 @@ def _is_number(text: str) -> bool:
 
 
 def build(config, scene) -> tuple[np.ndarray, np.ndarray]:
-    """The (table, start point) for ``config.driver.sim.script`` on this scene."""
+    """The (table, start point) for ``config.driver.sim.script`` on this scene, in the device's
+    base frame: planned in the scene's (a script file's rows too), then brought to the base's by
+    its pose (``config.base``), where the simulated hand moves."""
+    pose = config.base.pose()
+    table, start = _planned(config, scene, pose)
+    table = table.copy()
+    table[:, 1:4] = kin.to_base(pose, table[:, 1:4])
+    return table, kin.to_base(pose, start)
+
+
+def _planned(config, scene, pose) -> tuple[np.ndarray, np.ndarray]:
+    """``build``'s table and start point in the scene's frame."""
     d = config.driver.sim
     arm = config.device.arm
-    start = start_point(scene, arm)
+    start = start_point(scene, arm, pose)
     k_hand = d.hand_stiffness
     if d.script == "idle":
         return idle(start), start

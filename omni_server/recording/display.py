@@ -8,6 +8,8 @@ Times: ``t_ns`` is the loop's clock (CLOCK_MONOTONIC); the messages' stamps add 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .. import faults
@@ -15,6 +17,26 @@ from ..kinematics import Arm
 from . import ros2, ticks
 
 DISPLAY_HZ = 60.0
+
+
+class Shown(NamedTuple):
+    """One device as a recording or a view shows it: its name (its topics ``/<name>/...``), its
+    arm (drawn on the display channels), its frames (ros2.Frames) and what starts its log lines."""
+
+    name: str
+    arm: Arm
+    frames: ros2.Frames = ros2.Frames()
+    label: str = ""
+
+
+def shown(config, several: bool = False) -> Shown:
+    """A device of a run (its configuration) as shown: one device in its own frames, as always;
+    one placed by a base pose, or one of ``several``, with its base placed in ``world``, and one of
+    several under its name."""
+    name, base = config.zenoh.device, config.base
+    if not several and base == type(base)():
+        return Shown(name, config.device.arm)
+    return Shown(name, config.device.arm, ros2.Frames(name if several else "", (base.position, base.yaw)), f"{name}: " if several else "")
 #: Flags logged when they rise and when they clear: the ones that zero the force, and shutdown.
 LOGGED_FAULTS = faults.ZEROING | faults.SHUTDOWN
 
@@ -34,17 +56,21 @@ def channels(device: str) -> dict[str, tuple[str, str, bytes]]:
 class Display:
     """Turns batches of tick records into display messages, in tick order across batches."""
 
-    def __init__(self, arm: Arm, clock_offset_ns: int, display_hz: float = DISPLAY_HZ):
+    def __init__(self, arm: Arm, clock_offset_ns: int, display_hz: float = DISPLAY_HZ, frames: ros2.Frames = ros2.Frames(),
+                 label: str = ""):  # fmt: skip
+        """``frames``: the device's (ros2.Frames); ``label``: what starts its log lines (the
+        device's name, among several)."""
         self.arm, self.offset, self.display_ns = arm, int(clock_offset_ns), int(round(1e9 / display_hz))
+        self.frames, self.label = frames, label
         self._slot: int | None = None  # the display period of the last tick seen
         self._t0: int | None = None
         self._flags = 0
 
     def log(self, t_ns: int, level: str, text: str) -> Message:
-        return "log", t_ns, ros2.serialize(ros2.log(t_ns + self.offset, level, text))
+        return "log", t_ns, ros2.serialize(ros2.log(t_ns + self.offset, level, self.label + text))
 
     def scene(self, t_ns: int, scene) -> Message:
-        return "scene", t_ns, ros2.scene_meshes(t_ns + self.offset, scene)
+        return "scene", t_ns, ros2.scene_meshes(t_ns + self.offset, scene, self.frames.scene)
 
     def messages(self, batch: np.ndarray, views: bool = True) -> list[Message]:
         """The display channels at the first tick of each display period (unless ``views`` is
@@ -62,10 +88,10 @@ class Display:
         out = []
         for i in np.flatnonzero(slot != previous):
             rec, t_ns = batch[i], int(t[i])
-            wall = t_ns + self.offset
-            for channel, message in (("tf", ros2.frame_transforms(wall, rec)), ("joint_states", ros2.joint_states(wall, rec)),
-                                     ("pose", ros2.pose(wall, rec)), ("wrench", ros2.wrench(wall, rec)),
-                                     ("haptics", ros2.haptics(wall, rec, 2 * self.display_ns, self.arm))):  # fmt: skip
+            wall, frames = t_ns + self.offset, self.frames
+            for channel, message in (("tf", ros2.frame_transforms(wall, rec, frames)), ("joint_states", ros2.joint_states(wall, rec)),
+                                     ("pose", ros2.pose(wall, rec, frames)), ("wrench", ros2.wrench(wall, rec, frames)),
+                                     ("haptics", ros2.haptics(wall, rec, 2 * self.display_ns, self.arm, frames))):  # fmt: skip
                 out.append((channel, t_ns, ros2.serialize(message)))
         self._slot = int(slot[-1])
         return out

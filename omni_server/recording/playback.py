@@ -30,14 +30,17 @@ class Playback:
     ``BridgeHost``), so a replay publishes on the same keys in the same formats; commands that
     would change a live run are refused."""
 
-    def __init__(self, path: str | Path, zenoh: ZenohConfig, *, speed: float = 1.0, t_from: float | None = None, t_to: float | None = None):
+    def __init__(self, path: str | Path, zenoh: ZenohConfig, *, speed: float = 1.0, t_from: float | None = None, t_to: float | None = None,
+                 device: str | None = None):  # fmt: skip
+        """``device``: which device of a recording of several, by name; it plays under that name."""
         self.path = str(path)
-        records, _, metadata = read(path)
+        records, _, metadata = read(path, device)
         if not speed > 0:
             raise RecordingError(path, f"--speed must be > 0, got {speed}")
         self.speed = speed
         # The recorded device and scene, on this machine's zenoh settings; commands are refused.
-        self.config = dataclasses.replace(recorded_config(metadata, self.path, ["control.allow_remote=false"]), zenoh=zenoh)
+        self.config = dataclasses.replace(recorded_config(metadata, self.path, ["control.allow_remote=false"]),
+                                          zenoh=dataclasses.replace(zenoh, device=device) if device else zenoh)  # fmt: skip
         self.scene = recorded_scene(metadata, self.path, self.config)
         self.period_ns = int(round(1e9 / self.config.servo.rate_hz))
         self.recorded_driver = recorded_driver(metadata)
@@ -51,6 +54,7 @@ class Playback:
         self.clock_offset_ns = int(metadata.get("omni_server", {}).get("clock_offset_ns", 0))  # the recorded run's wall clock
         self.notes = Notes()
         self.zenoh_session = self.view_server = None  # a replay's bridge and view open their own
+        self.several = False  # it plays one device
         self.dropped_records = 0
         self.published = 0
 

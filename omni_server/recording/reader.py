@@ -50,12 +50,73 @@ def opened(path: Path) -> BinaryIO:
     return open(fd, "rb")
 
 
-def read(path: str | Path):
-    """(tick records, {topic: message count}, {metadata name: dict}) of a recording."""
-    return read_recording(path)[:3]
+def read(path: str | Path, device: str | None = None):
+    """(tick records, {topic: message count}, {metadata name: dict}) of a recording: of
+    ``device``, by name, in a recording of several (``device_metadata``)."""
+    return read_recording(path, device)[:3]
 
 
-def read_recording(path: str | Path):
+def device_of(topic: str) -> str:
+    """The device a tick channel's topic names: ``/left/ticks`` -> ``left``."""
+    return topic.strip("/").split("/")[0]
+
+
+def _chosen(path: Path, candidates: list, device: str | None):
+    """The tick channel of ``device`` among ``candidates``; with no name, the only one. A topic
+    written twice (a file another tool rewrote) is its first channel's."""
+    firsts = {}
+    for c in candidates:
+        firsts.setdefault(device_of(c.topic), c)
+    names, candidates = list(firsts), list(firsts.values())
+    if device is None:
+        if len(candidates) > 1:
+            raise RecordingError(path, f"holds {len(names)} devices ({', '.join(names)}): choose one with --device")
+        return candidates[0]
+    if device not in names:
+        raise RecordingError(path, f"holds no device {device!r}; it holds {', '.join(names)}")
+    return candidates[names.index(device)]
+
+
+def device_metadata(metadata: dict[str, dict[str, str]], device: str) -> dict[str, dict[str, str]]:
+    """One device's metadata out of a recording of several: its ``<name>/`` entries named as a
+    one-device recording names them (``config``, ``scene``, ``scene.1``, ...), over the shared
+    ones; a one-device recording's as it is. So whatever reads one device's recording (info,
+    replay, re-simulation, analyze) reads a device of several the same way."""
+    try:
+        names = json.loads(metadata.get("omni_server", {}).get("devices", "[]"))
+    except ValueError:
+        names = []
+    if not names:
+        return metadata
+    prefix = f"{device}/"
+    shared = {n: m for n, m in metadata.items() if not any(n.startswith(f"{d}/") for d in names)}
+    return shared | {n[len(prefix) :]: m for n, m in metadata.items() if n.startswith(prefix)}
+
+
+def devices(path: str | Path) -> list[str]:
+    """The names of the devices a recording holds, in the order written; none if it is no
+    readable recording (``read`` says why)."""
+    with opened(Path(path)) as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except (McapError, ValueError, EOFError, KeyError, OSError, zstandard.ZstdError):
+            return []
+    if summary is None:
+        return []
+    return list(dict.fromkeys(device_of(c.topic) for c in _tick_channels(summary) or _column_channels(summary)))
+
+
+def _tick_channels(summary) -> list:
+    return [c for c in summary.channels.values() if c.message_encoding == ticks.MESSAGE_ENCODING
+            and summary.schemas.get(c.schema_id) and summary.schemas[c.schema_id].name == ticks.SCHEMA_NAME]  # fmt: skip
+
+
+def _column_channels(summary) -> list:
+    """A recording's from before the tick channel was a ROS 2 message."""
+    return [c for c in summary.channels.values() if c.message_encoding == columns.MESSAGE_ENCODING]
+
+
+def read_recording(path: str | Path, device: str | None = None):
     """``read``'s three, then the fields of the record that the file does not hold (an older
     version's; they read as ``servo.record.MISSING``)."""
     path = Path(path)
@@ -76,18 +137,17 @@ def read_recording(path: str | Path):
             channels = summary.channels
             counts = {channels[i].topic: n for i, n in summary.statistics.channel_message_counts.items()}
             # Only the tick channel is decoded: the display channels hold most of the messages.
-            tick = [c for c in channels.values() if c.message_encoding == ticks.MESSAGE_ENCODING
-                    and summary.schemas.get(c.schema_id) and summary.schemas[c.schema_id].name == ticks.SCHEMA_NAME]  # fmt: skip
-            old = [c.topic for c in channels.values() if c.message_encoding == columns.MESSAGE_ENCODING]
+            tick, old = _tick_channels(summary), _column_channels(summary)
             if not (tick or old):
                 raise RecordingError(path, "holds no tick channel")
+            channel = _chosen(path, tick or old, device)
             if tick:
-                found = ticks.layout(summary.schemas[tick[0].schema_id].data)
-                batches = _tick_messages(f, reader, summary, tick[0].id, found)
+                found = ticks.layout(summary.schemas[channel.schema_id].data)
+                batches = _tick_messages(f, reader, summary, channel.id, found)
             else:  # a recording from before the tick channel was a ROS 2 message
                 found = columns.DTYPE
-                batches = [columns.decode(message.data) for _, _, message in reader.iter_messages(topics=old)]
-            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+                batches = [columns.decode(message.data) for _, _, message in reader.iter_messages(topics=[channel.topic])]
+            metadata = device_metadata({m.name: dict(m.metadata) for m in reader.iter_metadata()}, device_of(channel.topic))
         except ticks.UnknownLayout as e:
             raise RecordingError(path, f"its {ticks.SCHEMA_NAME} definition is not one this version reads: {e}") from None
         except (McapError, ValueError, EOFError, KeyError, zstandard.ZstdError) as e:
@@ -162,10 +222,13 @@ def _tick_messages(f, reader, summary, channel: int, found: np.dtype) -> list[np
     return batches
 
 
-def describe(path: str | Path) -> dict:
+def describe(path: str | Path, device: str | None = None) -> dict:
     """Channels and counts, duration, achieved tick rate, gaps, faults and the record's fields
-    the file does not hold."""
-    records, counts, metadata, missing = read_recording(path)
+    the file does not hold; of every device of a recording of several, each under its name,
+    unless ``device`` names one."""
+    if device is None and len(names := devices(path)) > 1:
+        return {"file": str(path), "devices": {name: describe(path, name) for name in names}}
+    records, counts, metadata, missing = read_recording(path, device)
     t = records["t_ns"].astype(np.int64)
     duration = (t[-1] - t[0]) * 1e-9
     rate = float(metadata.get("omni_server", {}).get("rate_hz", 0.0)) or None

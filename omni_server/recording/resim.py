@@ -103,9 +103,10 @@ def start_tip(metadata: dict, source: str) -> np.ndarray:
 class Resimulation:
     """A recording ready to re-simulate: ``run()`` returns the new tick records."""
 
-    def __init__(self, path: str | Path, *, scene_path: str | None = None, overrides=()):
+    def __init__(self, path: str | Path, *, scene_path: str | None = None, overrides=(), device: str | None = None):
+        """``device``: which device of a recording of several, by name."""
         self.path = str(path)
-        self.recorded, self.counts, self.metadata = read(path)
+        self.recorded, self.counts, self.metadata = read(path, device)
         ticks = self.recorded["tick"]
         if len(ticks) and (ticks[0] != 0 or np.any(np.diff(ticks) != 1)):
             raise RecordingError(path, "ticks are missing (dropped records), so the run cannot be re-simulated")
@@ -150,7 +151,7 @@ class Resimulation:
         every = every_object(n_objects)
         view = SceneView(meta, scene.mesh, every, every, self.materials, effects)
         recorded = Recorded(self.env, self.ext)
-        servo = L.Servo(d.io, c.device.arm.params, self.params.control, self.params.safety, L.loop_state())
+        servo = L.Servo(d.io, c.device.arm.params, c.base.pose(), self.params.control, self.params.safety, L.loop_state())
         chunk = CHUNK if speed is None else 100
         t_rec = (self.recorded["t_ns"] - self.recorded["t_ns"][0]) * 1e-9 if n else np.zeros(0)
         start = time.perf_counter()

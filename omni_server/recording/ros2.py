@@ -2,12 +2,16 @@
 rosbags Humble type store, so that a recording is a ROS 2 bag (MCAP profile ``ros2``): Foxglove
 draws it natively and ``ros2 bag play`` publishes it.
 
-Frames: ``base`` is the device frame of the paper (m); ``tip`` and ``proxy`` hang from it.
+Frames (``Frames``): ``base`` is the device frame of the paper (m); ``tip`` and ``proxy`` hang
+from the scene's frame, which is ``base`` for one device. Several devices name theirs under their
+names (``left/base``) and hang them all from ``world``, the scene's frame, each base where its
+pose puts it.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
@@ -18,6 +22,8 @@ STORE = get_typestore(Stores.ROS2_HUMBLE)
 T = STORE.types
 
 BASE = "base"
+#: The scene's frame, when it is not the one device's base.
+WORLD = "world"
 #: As the ROS Omni drivers name them: the three arm joints, then the stylus gimbal.
 JOINTS = ("waist", "shoulder", "elbow", "yaw", "pitch", "roll")
 #: Force arrow length per newton (m/N): the 3.3 N limit draws 33 mm.
@@ -39,6 +45,19 @@ CHANNELS = {
     "scene": ("scene", "visualization_msgs/msg/MarkerArray"),
     "log": ("/rosout", "rcl_interfaces/msg/Log"),
 }
+
+
+class Frames:
+    """The frame names of a device named ``ns`` (``/left`` -> ``left/base``, ``left/tip``,
+    ``left/proxy``; no name: ``base``, ...) and ``scene``, the frame its tip and proxy positions
+    are in: its base, or ``world`` with ``place`` (position m, yaw rad about Y), its base's pose
+    in it."""
+
+    def __init__(self, ns: str = "", place: tuple | None = None):
+        prefix = ns.strip("/")
+        self.base, self.tip, self.proxy = (f"{prefix}/{name}" if prefix else name for name in ("base", "tip", "proxy"))
+        self.place = place
+        self.scene = self.base if place is None else WORLD
 
 
 def topic(channel: str, device: str) -> str:
@@ -81,11 +100,17 @@ def _orientation(rec):
     return _quaternion(q) if np.isfinite(q).all() else _quaternion()
 
 
-def frame_transforms(t_ns: int, rec):
-    """``base`` -> ``tip`` (with the stylus orientation) and ``base`` -> ``proxy`` at one tick."""
-    transforms = [T["geometry_msgs/msg/TransformStamped"](header=_header(t_ns), child_frame_id=child,
-                                                         transform=T["geometry_msgs/msg/Transform"](translation=_vector(rec[field]), rotation=rotation))
-                  for child, field, rotation in (("tip", "x", _orientation(rec)), ("proxy", "proxy", _quaternion()))]  # fmt: skip
+def frame_transforms(t_ns: int, rec, frames: Frames = Frames()):
+    """The scene's frame -> ``tip`` (with the stylus orientation) and -> ``proxy`` at one tick;
+    and -> ``base``, where the device is placed in a scene of several."""
+    TS, TF = T["geometry_msgs/msg/TransformStamped"], T["geometry_msgs/msg/Transform"]
+    transforms = [TS(header=_header(t_ns, frames.scene), child_frame_id=child, transform=TF(translation=_vector(rec[field]), rotation=rotation))
+                  for child, field, rotation in ((frames.tip, "x", _orientation(rec)), (frames.proxy, "proxy", _quaternion()))]  # fmt: skip
+    if frames.place is not None:
+        position, yaw = frames.place
+        turn = (math.cos(yaw / 2), 0.0, math.sin(yaw / 2), 0.0)  # about Y
+        transforms.append(TS(header=_header(t_ns, frames.scene), child_frame_id=frames.base,
+                             transform=TF(translation=_vector(position), rotation=_quaternion(turn))))  # fmt: skip
     return T["tf2_msgs/msg/TFMessage"](transforms=transforms)
 
 
@@ -98,21 +123,21 @@ def joint_states(t_ns: int, rec):
                                            velocity=np.concatenate([rec["qdot"], nan3]), effort=np.concatenate([rec["tau"], nan3]))  # fmt: skip
 
 
-def pose(t_ns: int, rec):
-    return T["geometry_msgs/msg/PoseStamped"](header=_header(t_ns), pose=T["geometry_msgs/msg/Pose"](
+def pose(t_ns: int, rec, frames: Frames = Frames()):
+    return T["geometry_msgs/msg/PoseStamped"](header=_header(t_ns, frames.scene), pose=T["geometry_msgs/msg/Pose"](
         position=_vector(rec["x"], "Point"), orientation=_orientation(rec)))  # fmt: skip
 
 
-def wrench(t_ns: int, rec):
+def wrench(t_ns: int, rec, frames: Frames = Frames()):
     """The force sent to the device, at the tip (the OMNI renders no torque)."""
-    return T["geometry_msgs/msg/WrenchStamped"](header=_header(t_ns, "tip"), wrench=T["geometry_msgs/msg/Wrench"](
+    return T["geometry_msgs/msg/WrenchStamped"](header=_header(t_ns, frames.tip), wrench=T["geometry_msgs/msg/Wrench"](
         force=_vector(rec["force"]), torque=_vector((0.0, 0.0, 0.0))))  # fmt: skip
 
 
 def _marker(t_ns: int, ns: str, kind: int, *, points=(), position=(0.0, 0.0, 0.0), scale=(1.0, 1.0, 1.0), color=(1.0, 1.0, 1.0, 1.0),
-            lifetime_ns: int = 0, action: int = 0, ident: int = 0):  # fmt: skip
+            lifetime_ns: int = 0, action: int = 0, ident: int = 0, frame: str = BASE):  # fmt: skip
     M = T["visualization_msgs/msg/Marker"]
-    return M(header=_header(t_ns), ns=ns, id=ident, type=kind, action=action,
+    return M(header=_header(t_ns, frame), ns=ns, id=ident, type=kind, action=action,
              pose=T["geometry_msgs/msg/Pose"](position=_vector(position, "Point"), orientation=_quaternion()),
              scale=_vector(scale), color=T["std_msgs/msg/ColorRGBA"](*map(float, color)),
              lifetime=_time(lifetime_ns, "Duration"),
@@ -134,25 +159,27 @@ def arm_outline(rec, arm: kinematics.Arm) -> np.ndarray:
     return np.vstack([points, points[3] + STYLUS_M * axis / np.linalg.norm(axis)])
 
 
-def haptics(t_ns: int, rec, lifetime_ns: int, arm: kinematics.Arm):
-    """The arm and stylus, the tip and proxy spheres and, when a force is rendered, the force
-    arrow from the tip, each living until the next update."""
+def haptics(t_ns: int, rec, lifetime_ns: int, arm: kinematics.Arm, frames: Frames = Frames()):
+    """The arm and stylus (in the device's base frame), the tip and proxy spheres and, when a
+    force is rendered, the force arrow from the tip (in the scene's), each living until the next
+    update."""
     M = T["visualization_msgs/msg/Marker"]
-    d, e = PROXY_DIAMETER, TIP_DIAMETER
+    d, e, scene = PROXY_DIAMETER, TIP_DIAMETER, frames.scene
     markers = [_marker(t_ns, "arm", M.LINE_STRIP, points=arm_outline(rec, arm), scale=(LINK_WIDTH, 0.0, 0.0), color=(0.75, 0.75, 0.8, 1.0),
-                       lifetime_ns=lifetime_ns),
-               _marker(t_ns, "tip", M.SPHERE, position=rec["x"], scale=(e, e, e), color=(1.0, 0.85, 0.2, 1.0), lifetime_ns=lifetime_ns),
-               _marker(t_ns, "proxy", M.SPHERE, position=rec["proxy"], scale=(d, d, d), color=(0.2, 0.6, 1.0, 1.0), lifetime_ns=lifetime_ns)]  # fmt: skip
+                       lifetime_ns=lifetime_ns, frame=frames.base),
+               _marker(t_ns, "tip", M.SPHERE, position=rec["x"], scale=(e, e, e), color=(1.0, 0.85, 0.2, 1.0), lifetime_ns=lifetime_ns, frame=scene),
+               _marker(t_ns, "proxy", M.SPHERE, position=rec["proxy"], scale=(d, d, d), color=(0.2, 0.6, 1.0, 1.0), lifetime_ns=lifetime_ns,
+                       frame=scene)]  # fmt: skip
     force = np.asarray(rec["force"], dtype=float)
     if np.linalg.norm(force) > 1e-6:
         tip = np.asarray(rec["x"], dtype=float)
         markers.append(_marker(t_ns, "force", M.ARROW, points=(tip, tip + force * ARROW_M_PER_N), scale=(0.001, 0.003, 0.01),
-                               color=(1.0, 0.3, 0.1, 1.0), lifetime_ns=lifetime_ns))  # fmt: skip
+                               color=(1.0, 0.3, 0.1, 1.0), lifetime_ns=lifetime_ns, frame=scene))  # fmt: skip
     return T["visualization_msgs/msg/MarkerArray"](markers=markers)
 
 
-def scene_meshes(t_ns: int, scene) -> bytes:
-    """Every object of ``scene`` as a triangle list, kept until the next scene replaces them (the
+def scene_meshes(t_ns: int, scene, frame: str = BASE) -> bytes:
+    """Every object of ``scene`` as a triangle list in ``frame`` (the scene's), kept until the next scene replaces them (the
     array starts by deleting what was there), serialized.
 
     rosbags builds and serializes a Point at a time: 14 s of GIL for a 330k-triangle scene, which
@@ -160,12 +187,12 @@ def scene_meshes(t_ns: int, scene) -> bytes:
     gives way to the object's vertices as one array. CDR aligns a point to 8 bytes and a point is
     24, so what follows the points keeps its alignment and its bytes."""
     M = T["visualization_msgs/msg/Marker"]
-    markers, points = [_marker(t_ns, "", M.ARROW, action=M.DELETEALL)], []
+    markers, points = [_marker(t_ns, "", M.ARROW, action=M.DELETEALL, frame=frame)], []
     for i, obj in enumerate(scene.objects):
         v, f = np.asarray(obj.mesh.vertices, dtype="<f8"), np.asarray(obj.mesh.faces, dtype=np.int64)
         grey = 0.45 + 0.4 * (i % 3) / 2
         markers.append(_marker(t_ns, f"object/{obj.name}", M.TRIANGLE_LIST, points=[(*_PLACEHOLDER, i)], color=(grey, grey, 0.5, 0.6),
-                               ident=i))  # fmt: skip
+                               ident=i, frame=frame))  # fmt: skip
         points.append(v[f].reshape(-1, 3))
     cdr = serialize(T["visualization_msgs/msg/MarkerArray"](markers=markers))
     pieces, at = [], 0

@@ -2,7 +2,8 @@
 
 Each tick, at an absolute deadline (busy-wait, or sleep then spin):
   1. driver read          (q, buttons, status)
-  2. kinematics           x = f(q) (eq. 2), J (eq. 15), xdot = J qdot (eq. 14), |det J| (eq. 20)
+  2. kinematics           x = f(q) (eq. 2), J (eq. 15), both placed in the scene by the base's
+                          pose; xdot = J qdot (eq. 14), |det J| (eq. 20)
   3. rendering            proxy and penalty force on the scene mesh, near objects only
   4. safety               remote force, passivity, faults -> zero, ramps, clamps (peak, heat)
   5. tau = J^T F          (eq. 19)
@@ -136,11 +137,12 @@ def write_record(rec, row, tick, ls, ext, buttons, manip, geometry, flags):
 
 class Servo(NamedTuple):
     """What a tick works on: the driver's arrays, the arm's parameters (kinematics ARM_PARAMS),
-    the control words (CONTROL), the safety parameters (safety.PARAMS) and the loop's state
-    (LOOP_STATE)."""
+    its base's pose in the scene (kinematics.BASE_POSE), the control words (CONTROL), the safety
+    parameters (safety.PARAMS) and the loop's state (LOOP_STATE)."""
 
     driver: DriverIO
     arm: np.ndarray
+    base: np.ndarray
     control: Words
     safety: np.ndarray
     ls: np.ndarray
@@ -153,7 +155,7 @@ def servo_tick(servo, scene, tick, env, ext, rec, row):
     SceneView. Time enters only through ``env`` (ENVIRONMENT bits: stale geometry, watchdogs,
     shutdown) and ``ext`` (3,) N, the remote force in effect, so the same inputs give the same
     tick, bit for bit, live or re-simulated. Returns the tick's flags."""
-    driver, arm, control, safety, ls = servo
+    driver, arm, base, control, safety, ls = servo
     q, q_last, qdot = ls[LS.q : LS.q + 3], ls[LS.q_last : LS.q_last + 3], ls[LS.qdot : LS.qdot + 3]
     x, xdot, J = ls[LS.x : LS.x + 3], ls[LS.xdot : LS.xdot + 3], ls[LS.j : LS.j + 9].reshape((3, 3))
     tau, force, safe_force = ls[LS.tau : LS.tau + 3], ls[LS.force : LS.force + 3], ls[LS.safe_force : LS.safe_force + 3]
@@ -181,9 +183,10 @@ def servo_tick(servo, scene, tick, env, ext, rec, row):
         q_last[:] = q
         ls[LS.good_q] = 1.0
 
-    # 2. kinematics
+    # 2. kinematics, then into the scene's frame: the tip, proxy, force and record are the scene's
     kin.fk_into(q, arm, x)
     kin.jacobian_into(q, arm, J)
+    kin.to_scene_into(base, x, J)
     for i in range(3):
         xdot[i] = J[i, 0] * qdot[0] + J[i, 1] * qdot[1] + J[i, 2] * qdot[2]
     manip = abs(J[0, 0] * (J[1, 1] * J[2, 2] - J[1, 2] * J[2, 1]) - J[0, 1] * (J[1, 0] * J[2, 2] - J[1, 2] * J[2, 0])

@@ -17,6 +17,7 @@ from numba import carray, cfunc, njit, types
 from numba.extending import intrinsic
 from llvmlite import ir
 
+from .. import faults
 from ..drivers.base import DriverIO
 from ..rendering.bvh import Mesh
 from ..words import Words
@@ -25,7 +26,7 @@ from .clock import monotonic_ns
 from .shared import Geometry, GeometrySlots, RingArrays
 
 #: Every array the loop takes, by its path in LoopArgs, then the loop's own (counters, scratch).
-ARRAYS = ("servo.driver.state", "servo.driver.params", "servo.driver.table", "servo.arm",
+ARRAYS = ("servo.driver.state", "servo.driver.params", "servo.driver.table", "servo.arm", "servo.base",
           "servo.control.f8", "servo.control.i8", "servo.safety", "servo.ls", "feedback.f8", "feedback.i8",
           *(f"geometry.{side}.{field}" for side in ("shared", "private")
             for field in ("meta.f8", "meta.i8", "near", "materials", "effects")),
@@ -90,17 +91,23 @@ def _slots(t, meta_f8, meta_i8, near, materials, effects):
                          _a3(t, effects, f8))  # fmt: skip
 
 
-@cfunc(types.uint32(types.voidptr, types.int64), nogil=True, cache=True)
-def scheduled_tick(user, stop):
+#: What ``scheduled_tick`` returns, bit by bit: the loop is done; its tick had a fault that zeroes
+#: its group's force (faults.GROUP_SPREAD).
+TICK_DONE, TICK_SPREAD = 1, 2
+
+
+@cfunc(types.uint32(types.voidptr, types.int64, types.int64), nogil=True, cache=True)
+def scheduled_tick(user, stop, imposed):
     """One tick of the loop whose table is ``user``; ``stop`` != 0 asks it to ramp the force out
-    and stop (the device failed). Returns 1 once the loop is done, else 0."""
+    and stop (the device failed); ``imposed``: ENVIRONMENT bits from outside the device
+    (faults.GROUP: another device of its group faulted). Returns TICK_DONE | TICK_SPREAD bits."""
     t = carray(user, (N_TABLE,), np.int64)
     f8, i8 = np.float64, np.int64
     control = Words(_a1(t, A.servo_control_f8, f8), _a1(t, A.servo_control_i8, i8))
     args = L.LoopArgs(
         L.Servo(DriverIO(t[T_KIND], _a1(t, A.servo_driver_state, f8), _a1(t, A.servo_driver_params, f8),
                          _a2(t, A.servo_driver_table, f8)),
-                _a1(t, A.servo_arm, f8), control, _a1(t, A.servo_safety, f8), _a1(t, A.servo_ls, f8)),
+                _a1(t, A.servo_arm, f8), _a1(t, A.servo_base, f8), control, _a1(t, A.servo_safety, f8), _a1(t, A.servo_ls, f8)),
         Words(_a1(t, A.feedback_f8, f8), _a1(t, A.feedback_i8, i8)),
         Geometry(_slots(t, A.geometry_shared_meta_f8, A.geometry_shared_meta_i8, A.geometry_shared_near,
                         A.geometry_shared_materials, A.geometry_shared_effects),
@@ -117,10 +124,11 @@ def scheduled_tick(user, stop):
         L.loop_start(control, lc, now)
     if stop != 0:
         control.i8[L.CT.stop] = 1
-    done = L.loop_tick(args, lc, work, now, 0)
+    done = L.loop_tick(args, lc, work, now, imposed)
     # The scheduler keeps the time: its next call is due one period after this one.
     lc[L.LC.deadline] = now + control.i8[L.CT.period_ns]
-    return 1 if done else 0
+    spread = control.i8[L.CT.last_flags] & faults.GROUP_SPREAD
+    return (TICK_DONE if done else 0) | (TICK_SPREAD if spread != 0 else 0)
 
 
 class ScheduledLoop:

@@ -35,7 +35,7 @@ from ..config import FoxgloveConfig
 from ..errors import ConfigError, describe
 from ..notes import Throttle
 from ..recording import ticks
-from ..recording.display import VIEWS, Display, channels
+from ..recording.display import VIEWS, Display, channels, shown
 from ..servo.clock import python_monotonic_ns
 from .host import BridgeHost
 from .view_front import ViewFront
@@ -241,7 +241,8 @@ class FoxgloveView:
     def __init__(self, host: BridgeHost, fc: FoxgloveConfig):
         self.host = host
         device = host.config.zenoh.device
-        self.display = Display(host.config.device.arm, host.clock_offset_ns, fc.display_hz)
+        how = shown(host.config, host.several)
+        self.display = Display(how.arm, host.clock_offset_ns, fc.display_hz, how.frames, how.label)
         self.every = max(1, round(1e9 / host.period_ns / fc.tick_hz))  # ticks per tick message
         self.feeder = None  # set by the Feeder that runs this
         self._throttle = Throttle()

@@ -18,7 +18,8 @@ class BridgeHost(Protocol):
     (notes.Notes, what ``note`` posts), ``clock_offset_ns`` (the ticks' clock to wall-clock time)
     and ``zenoh_session`` and ``view_server``: the zenoh session and the Foxglove view's server to
     share (the devices of one server share the first's), or None, and the bridge or the view
-    opens one and puts it there. Commands raise an ``OmniError`` (or
+    opens one and puts it there; ``several``: whether it is one of several devices of one server
+    (a view shows it under its name). Commands raise an ``OmniError`` (or
     wire.WireError) to refuse."""
 
     config: object
@@ -30,6 +31,7 @@ class BridgeHost(Protocol):
     clock_offset_ns: int
     zenoh_session: object
     view_server: object
+    several: bool
 
     @property
     def dropped_records(self) -> int: ...

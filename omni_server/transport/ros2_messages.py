@@ -1,6 +1,7 @@
 """The device's ROS 2 messages, one per tick, as CDR templates (``transport/cdr.py``): the
 messages ``recording/ros2.py`` builds one at a time for a recording's display channels, in the
-frames of a node's namespace (``<ns>/base``, ``<ns>/tip``, ``<ns>/proxy``; the paper's axes, m).
+frames of a node's namespace (``<ns>/base``, ``<ns>/tip``, ``<ns>/proxy``; the paper's axes, m;
+``recording/ros2.py Frames``).
 Stamps are wall-clock time.
 """
 
@@ -8,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from ..recording.ros2 import JOINTS
+from ..recording.ros2 import JOINTS, Frames
 from .cdr import Template
 
 #: ROS 2 type of each message, by its name here.
@@ -29,32 +30,29 @@ OMNI_MSGS = {
 }
 
 
-class Frames:
-    """The frame names of a node in namespace ``ns`` (``/omni0`` -> ``omni0/base``, ...)."""
-
-    def __init__(self, ns: str):
-        prefix = ns.strip("/")
-        self.base, self.tip, self.proxy = (f"{prefix}/{name}" if prefix else name for name in ("base", "tip", "proxy"))
-
-
 def templates(frames: Frames) -> dict:
     """Each per-tick message's template, by its name in TYPES.
 
     - joint_states: the six joints; rad, rad/s and N m for the arm, the gimbal's angles where
       measured (NaN otherwise), its rates and efforts unknown (NaN);
-    - pose: the tip (m) and the stylus orientation where measured;
-    - wrench: the force sent to the device (N, base axes), at the tip; the OMNI renders no torque;
-    - tf: ``base`` -> ``tip`` (with the stylus orientation) and ``base`` -> ``proxy``;
+    - pose: the tip (m) and the stylus orientation where measured, in the scene's frame;
+    - wrench: the force sent to the device (N, the scene's axes), at the tip; the OMNI renders
+      no torque;
+    - tf: the scene's frame -> ``tip`` (with the stylus orientation) and -> ``proxy``; and ->
+      ``base`` for a device placed by a base pose (its scene's frame is ``world`` then);
     - button: the stylus buttons as the ROS Omni drivers send them."""
     nan3 = (math.nan,) * 3
-    tf = Template().length(2)
+    tf = Template().length(2 if frames.place is None else 3)
     for child, field, rotation in ((frames.tip, "x", "orientation"), (frames.proxy, "proxy", None)):
-        tf.stamp().string(frames.base).string(child).record(field).quaternion(rotation)
+        tf.stamp().string(frames.scene).string(child).record(field).quaternion(rotation)
+    if frames.place is not None:  # where the base sits in the scene: turned about Y
+        position, yaw = frames.place
+        tf.stamp().string(frames.scene).string(frames.base).constant(*position).constant(0.0, math.sin(yaw / 2), 0.0, math.cos(yaw / 2))
     return {
         "joint_states": (Template().stamp().string("").strings(JOINTS).length(6).record("q").record("gimbal")
                          .length(6).record("qdot").constant(*nan3).length(6).record("tau").constant(*nan3).build()),
-        "pose": Template().stamp().string(frames.base).record("x").quaternion("orientation").build(),
-        "wrench": Template().stamp().string(frames.base).record("force").constant(0.0, 0.0, 0.0).build(),
+        "pose": Template().stamp().string(frames.scene).record("x").quaternion("orientation").build(),
+        "wrench": Template().stamp().string(frames.scene).record("force").constant(0.0, 0.0, 0.0).build(),
         "tf": tf.build(),
         "button": Template().buttons().build(),
     }  # fmt: skip

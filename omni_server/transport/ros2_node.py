@@ -94,7 +94,10 @@ class Ros2Node:
         namespace = rc.namespace or f"/{host.config.zenoh.device}"
         self.node = rmw.Node(domain, str(self.session.info.zid()), namespace, rc.node)
         self.store = typestore()
-        self.frames = Frames(namespace)
+        # One device at the scene's origin: its base is the scene's frame. Placed, or one of
+        # several, it hangs from ``world``, as in a recording.
+        base = host.config.base
+        self.frames = Frames(namespace, (base.position, base.yaw) if host.several or base != type(base)() else None)
         made = templates(self.frames)
         self.messages = Messages({name: made[name] for name in EVERY_TICK})
         self.tf, self.button = Messages({"tf": made["tf"]}), Messages({"button": made["button"]})
@@ -179,7 +182,8 @@ class Ros2Node:
             self.refusals.refuse(f"{self.endpoints[name]['topic']} ({self.endpoints[name]['type']})", e)
 
     def _force(self, payload, name: str) -> np.ndarray:
-        """The force (3,) N of a WrenchStamped in the base frame, or an OmniFeedback."""
+        """The force (3,) N of a WrenchStamped in the scene's frame (the base's, for a device at
+        the scene's origin), or an OmniFeedback."""
         if not self.host.config.control.allow_remote:
             raise wire.WireError("remote control is disabled ([control] allow_remote = false)")
         if (size := len(payload)) > (limit := wire.MAX_BYTES["force_feedback"]):
@@ -191,8 +195,8 @@ class Ros2Node:
             raise wire.WireError(f"not a {typename} in CDR ({type(e).__name__})") from None
         if name == "force_feedback":
             frame = msg.header.frame_id
-            if frame not in ("", self.frames.base):
-                raise wire.WireError(f"a force is taken in the base frame {self.frames.base!r} only, got {frame!r}")
+            if frame not in ("", self.frames.scene):
+                raise wire.WireError(f"a force is taken in the frame {self.frames.scene!r} only, got {frame!r}")
             vector = msg.wrench.force
         else:
             vector = msg.force
