@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -237,14 +238,15 @@ def devices_compared(config: Config, scene, devices: int, blocks: int, block_s: 
     run places it), alternated block by block, each device tracing the rock with its own scene
     thread. Per block kind: the compute per tick (the sum of its devices' ``compute_ns``), the
     missed deadlines and period error of the first device (the loop's clock) and of the last (its
-    tick starts after the others'), after the first STARTUP_S."""
+    tick starts after the others'), after the first STARTUP_S, and the servo thread's involuntary
+    context switches a second."""
     from ..config import DeviceEntry
     from ..rig import Rig
 
     start = scripts.start_point(scene, config.device.arm)
     table, q0 = rock_tour(scene, start, block_s + STARTUP_S, laps=1), kin.inverse(start, config.device.arm)
     skip = int(STARTUP_S * config.servo.rate_hz)
-    got: dict[int, dict[str, list]] = {n: {"compute": [], "first": [], "last": []} for n in (1, devices)}
+    got: dict[int, dict[str, list]] = {n: {"compute": [], "first": [], "last": [], "switches": []} for n in (1, devices)}
     # A first block, not counted: a process's first server missed its deadlines by ~9 us
     # throughout (p50), whichever kind it was, and the blocks after it by 0.01 us.
     for i, n in enumerate((1, *[k for _ in range(blocks) for k in (1, devices)])):
@@ -254,9 +256,11 @@ def devices_compared(config: Config, scene, devices: int, blocks: int, block_s: 
         rig = servers[0] if n == 1 else Rig(replace(config, devices=entries), servers=servers)
         rig.start(duration_s=block_s + STARTUP_S)
         rig.wait(block_s + 60)
-        rig.stop()
+        summary = rig.stop()
         if i == 0:
             continue
+        leader = summary["devices"]["d0"] if n > 1 else summary
+        got[n]["switches"].append(leader.get("servo_context_switches_per_s", {}).get("involuntary", float("nan")))
         ticks = [np.concatenate(r)[skip:] for r in records]
         common = min(len(t) for t in ticks)
         got[n]["compute"].append(np.sum([t["compute_ns"][:common] for t in ticks], axis=0) / 1e3)
@@ -267,10 +271,75 @@ def devices_compared(config: Config, scene, devices: int, blocks: int, block_s: 
     for n, g in got.items():
         compute = np.concatenate(g["compute"])
         out[str(n)] = {"compute_us_per_tick": {"p50": float(np.median(compute)), "p99": float(np.percentile(compute, 99))},
-                       "first_device": timing(np.concatenate(g["first"]), period), "last_device": timing(np.concatenate(g["last"]), period)}  # fmt: skip
+                       "first_device": timing(np.concatenate(g["first"]), period), "last_device": timing(np.concatenate(g["last"]), period),
+                       "servo_involuntary_switches_per_s": float(np.median(g["switches"]))}  # fmt: skip
     one, many = out["1"], out[str(devices)]
     out["compute_ratio"] = {q: many["compute_us_per_tick"][q] / one["compute_us_per_tick"][q] for q in ("p50", "p99")}
     out["blocks"] = {"each": blocks, "seconds": block_s, "order": [1, devices]}
+    return out
+
+
+#: A subscriber in a process of its own: every tick of one device's state, until told to stop.
+DEVICE_SUBSCRIBER = """
+import struct, sys, time, numpy as np, zenoh
+from omni_server.config import ZenohConfig
+from omni_server.transport.session import keys, session_config
+zc = ZenohConfig(connect=(sys.argv[1],), listen=(), device=sys.argv[2])
+got = []
+with zenoh.open(session_config(zc, listen=False)) as session:
+    sub = session.declare_subscriber(keys(zc)["state"], lambda sample: got.append(struct.unpack_from("<q", bytes(sample.payload), 8)[0]))
+    print("ready", flush=True)
+    sys.stdin.readline()
+    time.sleep(1.0)  # what is still on its way
+np.save(sys.argv[3], np.array(got, dtype=np.int64))
+"""
+
+
+def delivered(config: Config, scene, devices: int, seconds: float) -> dict:
+    """``devices`` in one loop (rig.Rig), each published by its zenoh bridge on one shared
+    session, each to a subscriber in another process: per device, the ticks run, the states
+    delivered and the ticks missing from them."""
+    import tempfile
+
+    from ..config import DeviceEntry
+    from ..rig import Rig
+    from ..transport.bridge import ZenohBridge
+    from .zenoh import _port
+
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    names = [f"d{k}" for k in range(devices)]
+    start = scripts.start_point(scene, config.device.arm)
+    table, q0 = rock_tour(scene, start, seconds, laps=1), kin.inverse(start, config.device.arm)
+    configs = [replace(config, zenoh=replace(config.zenoh, listen=(endpoint,), device=name)) for name in names]
+    servers = [Server(c, scene=scene, driver=SimDriver(config.device.arm, table, q0)) for c in configs]
+    for server, c in zip(servers, configs):
+        server.zenoh_session = servers[0].zenoh_session  # the first bridge opens it
+        server.attach(ZenohBridge(server, c.zenoh))
+    entries = tuple(DeviceEntry(name, config.device, config.driver) for name in names)
+    rig = Rig(replace(configs[0], devices=entries), servers=servers)
+    with tempfile.TemporaryDirectory() as tmp:
+        outs = [Path(tmp) / f"{name}.npy" for name in names]
+        subs = [subprocess.Popen([sys.executable, "-c", DEVICE_SUBSCRIBER, endpoint, name, str(out)], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True) for name, out in zip(names, outs)]  # fmt: skip
+        try:
+            for sub in subs:
+                sub.stdout.readline()
+            rig.start(duration_s=seconds)
+            time.sleep(1.0)
+            rig.wait(seconds + 60)
+            summary = rig.stop()["devices"]
+            for sub in subs:
+                sub.stdin.write("done\n")
+                sub.stdin.flush()
+                sub.wait(timeout=60)
+        finally:
+            for sub in subs:
+                sub.kill()
+        got = [np.load(out) for out in outs]
+    out = {}
+    for name, ticks in zip(names, got):
+        run = summary[name]["ticks"]
+        out[name] = {"ticks": run, "delivered": int(len(ticks)), "missing": int(run - len(np.intersect1d(ticks, np.arange(run))))}
     return out
 
 
@@ -282,10 +351,13 @@ def run(config: Config, args) -> dict:
     if getattr(args, "devices", 1) > 1:
         blocks, block_s = (1, 2.0) if quick else (3, 10.0)
         result = {"idle": devices_compared(config, scene, args.devices, blocks, block_s)}
+        result["idle"]["state_delivered"] = delivered(config, scene, args.devices, block_s)
         if getattr(args, "load", False):
             with load("two busy processes"):
                 result["two busy processes"] = devices_compared(config, scene, args.devices, blocks, block_s)
-        return {f"devices_{args.devices}": result, "targets": {"compute_ratio_p50_max": 2.2, "missed": "no worse than 1 device, within the noise"}}
+                result["two busy processes"]["state_delivered"] = delivered(config, scene, args.devices, block_s)
+        return {f"devices_{args.devices}": result, "targets": {"compute_ratio_p50_max": 2.2, "missed": "no worse than 1 device, within the noise",
+                                                               "state_delivered": "every tick: missing 0"}}  # fmt: skip
     b1, s1, b4, s4 = (1, 2.0, 1, 1.0) if quick else (6, 10.0, 2, 10.0)
     result = {
         "1kHz": compare(config, scene, 1000.0, b1, s1),
