@@ -275,6 +275,8 @@ def devices_compared(config: Config, scene, devices: int, blocks: int, block_s: 
                        "servo_involuntary_switches_per_s": float(np.median(g["switches"]))}  # fmt: skip
     one, many = out["1"], out[str(devices)]
     out["compute_ratio"] = {q: many["compute_us_per_tick"][q] / one["compute_us_per_tick"][q] for q in ("p50", "p99")}
+    # Each block against the one just before it: the machine's noise moves a block's median by a third.
+    out["compute_ratio_p50_by_block"] = [float(np.median(b) / np.median(a)) for a, b in zip(got[1]["compute"], got[devices]["compute"])]
     out["blocks"] = {"each": blocks, "seconds": block_s, "order": [1, devices]}
     return out
 

@@ -29,14 +29,22 @@ class Shown(NamedTuple):
     label: str = ""
 
 
+def place(config, several: bool = False) -> tuple | None:
+    """Where a device's base is shown in ``world``, the scene's frame: (position m, yaw rad) if it
+    is placed by a base pose or one of ``several``; None for one device at the scene's origin,
+    whose base is the scene's frame."""
+    base = config.base
+    return (base.position, base.yaw) if several or base != type(base)() else None
+
+
 def shown(config, several: bool = False) -> Shown:
     """A device of a run (its configuration) as shown: one device in its own frames, as always;
     one placed by a base pose, or one of ``several``, with its base placed in ``world``, and one of
     several under its name."""
-    name, base = config.zenoh.device, config.base
-    if not several and base == type(base)():
-        return Shown(name, config.device.arm)
-    return Shown(name, config.device.arm, ros2.Frames(name if several else "", (base.position, base.yaw)), f"{name}: " if several else "")
+    name = config.zenoh.device
+    return Shown(name, config.device.arm, ros2.Frames(name if several else "", place(config, several)), f"{name}: " if several else "")
+
+
 #: Flags logged when they rise and when they clear: the ones that zero the force, and shutdown.
 LOGGED_FAULTS = faults.ZEROING | faults.SHUTDOWN
 

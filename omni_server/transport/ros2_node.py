@@ -28,6 +28,7 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 
 from ..config import ConfigError, Ros2Config
+from ..recording.display import place
 from ..rendering.safety import SP
 from . import rmw, wire
 from .bridge import changed_at
@@ -96,8 +97,7 @@ class Ros2Node:
         self.store = typestore()
         # One device at the scene's origin: its base is the scene's frame. Placed, or one of
         # several, it hangs from ``world``, as in a recording.
-        base = host.config.base
-        self.frames = Frames(namespace, (base.position, base.yaw) if host.several or base != type(base)() else None)
+        self.frames = Frames(namespace, place(host.config, host.several))
         made = templates(self.frames)
         self.messages = Messages({name: made[name] for name in EVERY_TICK})
         self.tf, self.button = Messages({"tf": made["tf"]}), Messages({"button": made["button"]})
