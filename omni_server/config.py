@@ -242,6 +242,22 @@ NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 
 @dataclass(frozen=True)
+class TeleopConfig:
+    """``[teleop]``: two devices of one server coupled, a master the hand holds and a slave it
+    moves (rendering/coupling.py), inside the servo tick, with no delay."""
+
+    master: str = setting("", doc="the master device's name, of [devices] (empty: no coupling)")
+    slave: str = setting("", doc="the slave device's name, of [devices]")
+    architecture: str = setting("position-position", choices=("position-position", "position-force"),
+                                doc="position-position: the master feels the coupling spring; position-force: the slave's environment force")  # fmt: skip
+    stiffness: float = setting(150.0, ge=0.0, doc="the coupling spring (N/m), at most both devices' max_stiffness")
+    damping: float = setting(0.5, ge=0.0, doc="the coupling damper (N s/m), at most both devices' max_damping")
+    position_scale: float = setting(1.0, gt=0.0, le=10.0, doc="slave motion per master motion")
+    force_scale: float = setting(1.0, ge=0.0, le=10.0, doc="master force per slave force")
+    clutch_button: int = setting(2, ge=0, le=3, doc="the master's buttons that decouple while held, as bits (1 grey, 2 white; 0: none)")
+
+
+@dataclass(frozen=True)
 class BaseConfig:
     """``[base]``, and ``[devices.<name>.base]`` for each of several: where a device's base frame
     sits in the scene, so two arms can face each other across one table. The scene's frame is
@@ -313,11 +329,29 @@ class Config:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
     ros2: Ros2Config = field(default_factory=Ros2Config)
+    teleop: TeleopConfig = field(default_factory=TeleopConfig)
     devices: tuple[DeviceEntry, ...] = ()
 
     def problems(self) -> list[tuple[str, str]]:
         if self.devices and self.base != BaseConfig():
             return [("base", "places the one device: with [devices], each has its own [devices.<name>.base]")]
+        return self._teleop_problems()
+
+    def _teleop_problems(self) -> list[tuple[str, str]]:
+        t = self.teleop
+        if not (t.master or t.slave):
+            return []
+        entries = {e.name: e for e in self.devices}
+        for key, name in (("teleop.master", t.master), ("teleop.slave", t.slave)):
+            if name not in entries:
+                return [(key, f"names no device of [devices]: {shown(name)} (they are {', '.join(entries) or 'none'})")]
+        if t.master == t.slave:
+            return [("teleop.slave", "a device cannot be its own slave")]
+        pair = (entries[t.master].device, entries[t.slave].device)
+        for key, value, limit in (("teleop.stiffness", t.stiffness, "max_stiffness"), ("teleop.damping", t.damping, "max_damping")):
+            bound = min(getattr(d, limit) for d in pair)
+            if value > bound:
+                return [(key, f"{value:g} exceeds the coupled devices' {limit}, {bound:g}")]
         return []
 
     def device_entries(self) -> tuple[DeviceEntry, ...]:

@@ -21,23 +21,41 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config, DeviceEntry
+from .config import Config, DeviceEntry, TeleopConfig
 from .errors import ConfigError, OmniError
+from .rendering.coupling import ARCHITECTURES, coupling_params
 from .server import Server
 
 def device_config(config: Config, entry: DeviceEntry) -> Config:
     """The configuration of one device of ``config``: its own device and driver tables, base pose,
     scene if it has one, and its name in the zenoh keys; the rest (servo, control, ...) is every
-    device's."""
+    device's, but for ``[teleop]``, which couples two of them."""
     scene = replace(config.scene, path=entry.scene) if entry.scene else config.scene
+    # The coupling is the rig's: a device's record keeps its force (f_ext).
     return replace(config, device=entry.device, driver=entry.driver, base=entry.base, scene=scene,
-                   zenoh=replace(config.zenoh, device=entry.name), devices=())  # fmt: skip
+                   zenoh=replace(config.zenoh, device=entry.name), devices=(), teleop=TeleopConfig())  # fmt: skip
 
 
-def fault_groups(entries: tuple[DeviceEntry, ...]) -> np.ndarray:
-    """(n,) int64: each device's fault group, by ``group`` name; a device with none is its own."""
+def fault_groups(entries: tuple[DeviceEntry, ...], teleop: TeleopConfig = TeleopConfig()) -> np.ndarray:
+    """(n,) int64: each device's fault group, by ``group`` name; a device with none is its own.
+    A teleoperation pair stops together, whatever its groups: the master's group joins the
+    slave's."""
     ids: dict[str, int] = {}
-    return np.array([ids.setdefault(e.group or f"/{e.name}", len(ids)) for e in entries], dtype=np.int64)
+    groups = np.array([ids.setdefault(e.group or f"/{e.name}", len(ids)) for e in entries], dtype=np.int64)
+    if teleop.master:
+        names = [e.name for e in entries]
+        groups[groups == groups[names.index(teleop.master)]] = groups[names.index(teleop.slave)]
+    return groups
+
+
+def coupling(config: Config) -> np.ndarray:
+    """The coupling of ``[teleop]`` (rendering/coupling.py PARAMS), by the devices' indices."""
+    t = config.teleop
+    if not t.master:
+        return coupling_params()
+    names = [e.name for e in config.device_entries()]
+    return coupling_params(names.index(t.master), names.index(t.slave), ARCHITECTURES[t.architecture], t.stiffness, t.damping,
+                           t.position_scale, t.force_scale, t.clutch_button)  # fmt: skip
 
 
 #: The keys of a device's own tables: an error in one names the device's (``devices.left.driver...``).
@@ -63,7 +81,9 @@ class Rig:
         self.names = [e.name for e in entries]
         self.servers = servers or [_server(config, e, config_dir, several=len(entries) > 1) for e in entries]
         self.leader, self.followers = self.servers[0], self.servers[1:]
-        self.leader.lead(self.followers, fault_groups(entries))
+        if config.teleop.master and self.leader.driver.owns_clock:
+            raise ConfigError("config", "teleop.master", f"the {self.leader.driver.name} driver's devices cannot be coupled yet: its scheduler runs them")
+        self.leader.lead(self.followers, fault_groups(entries, config.teleop), coupling(config))
         self.failed: OmniError | None = None
 
     # What run_in_foreground reads of a server: the first device's.

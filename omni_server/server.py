@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numba
@@ -28,6 +29,7 @@ from .errors import ConfigError, OmniError, SceneError
 from .lifecycle import Lifecycle, Step
 from .notes import Notes
 from .scene import SceneLimits, load_scene
+from .rendering.coupling import N_COUPLING_STATE, coupling_params
 from .servo import clock
 from .servo import loop as L
 from .servo.edge import Edge, Feeder, Sink, Stats
@@ -66,6 +68,9 @@ class Server(ServerCommands):
         if config.devices:
             # Refused, never dropped: a server that ran [device] instead would feel like the wrong limits.
             raise ConfigError("config", "devices", "a Server runs one device: several are a rig.Rig's")
+        if config.driver.sim.script_file:  # found as a scene is: from the config file's folder first
+            sim = replace(config.driver.sim, script_file=str(resolve(config.driver.sim.script_file, config_dir)))
+            config = replace(config, driver=replace(config.driver, sim=sim))
         self.config = config
         self.scene_dir = resolve(config.control.scene_dir, config_dir)  # where remote scenes' meshes may come from
         c = config.servo
@@ -101,6 +106,8 @@ class Server(ServerCommands):
         self.failed: OmniError | None = None  # the failure that stopped the run, if one did
         self._followers: list[Server] = []  # servers of other devices whose loops this one's runs (lead)
         self._groups = None
+        self._coupling = coupling_params()  # no coupling (lead)
+        self.coupling_state = np.zeros(N_COUPLING_STATE)
         self.several = False  # one of several devices of one loop (lead): shown under its name
         self.zenoh_session = None  # a session to share, set by a rig: the leading device's bridge's
         self.view_server = None  # the same for the Foxglove view (transport/foxglove.py ViewServer)
@@ -124,12 +131,14 @@ class Server(ServerCommands):
         servo = L.Servo(self.driver.io, self.arm.params, self.base_pose, self.control, self.safety, self.loop_state)
         return L.LoopArgs(servo, self.feedback, geometry, self.ring.arrays)
 
-    def lead(self, followers: list["Server"], groups) -> None:
+    def lead(self, followers: list["Server"], groups, coupling=None) -> None:
         """Run the loops of ``followers`` (servers of other devices, ``follow``-started) in this
         one's servo loop (loop.run_rig), with ``groups`` (n,) int64 the fault group of each device,
-        this one first (rig.py). A driver that keeps its own clock runs them all in its
-        scheduler's one callback instead."""
+        this one first (rig.py), and ``coupling`` (rendering/coupling.py PARAMS) coupling two of
+        them, if given. A driver that keeps its own clock runs them all in its scheduler's one
+        callback instead."""
         self._followers, self._groups = followers, groups
+        self._coupling = coupling_params() if coupling is None else coupling
         for server in self.devices():
             server.several = len(followers) > 0
 
@@ -150,7 +159,7 @@ class Server(ServerCommands):
             groups = self._groups if self._followers else np.zeros(1, dtype=np.int64)
             return self.driver.run_scheduled([(s.driver, ScheduledLoop(s._args())) for s in self.devices()], groups)
         if self._followers:
-            return L.run_rig(self._rig(), self._groups)
+            return L.run_rig(self._rig(), self._groups, self._coupling, self.coupling_state)
         return L.run_loop(self._args())
 
     def compile(self) -> float:
@@ -159,7 +168,7 @@ class Server(ServerCommands):
         if self.driver.owns_clock:
             pass  # its scheduler's callback and the loop's tick are compiled (cfuncs) on import
         elif self._followers:
-            L.run_rig.compile((numba.typeof(self._rig()), numba.typeof(self._groups)))
+            L.run_rig.compile(tuple(numba.typeof(a) for a in (self._rig(), self._groups, self._coupling, self.coupling_state)))
         else:
             L.run_loop.compile((numba.typeof(self._args()),))
         return time.perf_counter() - t0

@@ -172,17 +172,17 @@ def _planned(config, scene, pose) -> tuple[np.ndarray, np.ndarray]:
     """``build``'s table and start point in the scene's frame."""
     d = config.driver.sim
     arm = config.device.arm
-    start = start_point(scene, arm, pose)
-    k_hand = d.hand_stiffness
-    if d.script == "idle":
-        return idle(start), start
-    if d.script == "press":
-        return press(scene, start, d.press_force, k_hand), start
-    if d.script == "file":
+    if d.script == "file":  # it starts where its first row is
         if not d.script_file:
             raise ConfigError("config", "driver.sim.script_file", "script = 'file' needs driver.sim.script_file")
         table = from_csv(d.script_file)
         return table, table[0, 1:4]
+    start = start_point(scene, arm, pose)
+    k_hand = d.hand_stiffness
+    if d.script in ("idle", "limp"):
+        return idle(start), start
+    if d.script == "press":
+        return press(scene, start, d.press_force, k_hand), start
     if d.script in ("cylinder", "labyrinth"):
         if scene.waypoints is None:
             raise ConfigError("config", "driver.sim.script", f"script {d.script!r} needs a scene with waypoints, {scene.name!r} has none")

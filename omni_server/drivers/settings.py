@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from ..setting import setting
 
 #: The simulated operator's scripts (``drivers.scripts.build``).
-SCRIPTS = ("demo", "idle", "press", "cylinder", "labyrinth", "file")
+SCRIPTS = ("demo", "idle", "press", "cylinder", "labyrinth", "file", "limp")
 #: The simulated operator's hands: ``impaired`` adds tremor and hesitations to the traces.
 OPERATORS = ("healthy", "impaired")
 

@@ -174,7 +174,9 @@ class SimDriver(Driver):
     @classmethod
     def from_config(cls, config, scene) -> "SimDriver":
         d, arm = config.driver.sim, config.device.arm
-        hand = {"hand_stiffness": d.hand_stiffness, "hand_damping": d.hand_damping}
+        # "limp": no hand holds the stylus; only the motors move it (a teleoperation slave).
+        limp = d.script == "limp"
+        hand = {"hand_stiffness": 0.0 if limp else d.hand_stiffness, "hand_damping": 0.0 if limp else d.hand_damping}
         table, start = scripts.build(config, scene)
         return cls(arm, table, kin.inverse(start, arm), **hand)
 

@@ -183,11 +183,15 @@ class Recorder:
     def start(self) -> None:
         offset = self.server.clock_offset_ns
         runs = [(s.config.zenoh.device, run_metadata(s.config, s.scene, s.driver_description(), s.start_tip, offset)) for s in self.servers]
-        self.writer = RecordingWriter(self.path, [shown(s.config, len(self.servers) > 1) for s in self.servers], rig_metadata(runs, offset), offset)
-        now = python_monotonic_ns()
-        for k, s in enumerate(self.servers):
-            self.writer.scene(now, s.scene, k)
-            self.writer.log(now, "info", f"started: scene {s.scene.name!r}, driver {s.driver.name}, {1e9 / s.period_ns:g} Hz", k)
+        try:
+            self.writer = RecordingWriter(self.path, [shown(s.config, len(self.servers) > 1) for s in self.servers], rig_metadata(runs, offset), offset)
+            now = python_monotonic_ns()
+            for k, s in enumerate(self.servers):
+                self.writer.scene(now, s.scene, k)
+                self.writer.log(now, "info", f"started: scene {s.scene.name!r}, driver {s.driver.name}, {1e9 / s.period_ns:g} Hz", k)
+        except OSError as e:  # a full disk from the first bytes on: the recording stops, the run goes on
+            self.error = e
+            return
         self._notes = [s.notes.reader() for s in self.servers]
         self._thread.start()
 
@@ -197,7 +201,8 @@ class Recorder:
         if self.writer is None:
             return
         self._stop.set()
-        self._thread.join(timeout=60.0)
+        if self._thread.ident is not None:  # it never started if the disk was full at once
+            self._thread.join(timeout=60.0)
         if self.error is not None:
             try:
                 self.writer.finish()

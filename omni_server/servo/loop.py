@@ -35,6 +35,7 @@ from ..drivers.base import READ_OK, DriverIO
 from ..drivers.dispatch import driver_read, driver_write
 from ..rendering import force as rf
 from ..rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control
+from ..rendering.coupling import CP, couple
 from ..rendering.safety import N_SAFETY_STATE, SP, SS, apply_safety
 from .record import T
 from .clock import monotonic_ns, next_deadline, wait_until
@@ -247,15 +248,17 @@ class LoopArgs(NamedTuple):
 
 
 class Scratch(NamedTuple):
-    """Per-loop scratch: ``ts`` (2,) int64 for the clock, ``ext`` (3,) N the remote force."""
+    """Per-loop scratch: ``ts`` (2,) int64 for the clock, ``ext`` (3,) N the remote force in
+    effect, ``coupled`` (3,) N a coupling's force on the device about to tick (run_rig's)."""
 
     ts: np.ndarray
     ext: np.ndarray
+    coupled: np.ndarray
 
 
 @njit(cache=True, nogil=True)
 def scratch():
-    return Scratch(np.zeros(2, dtype=np.int64), np.zeros(3))
+    return Scratch(np.zeros(2, dtype=np.int64), np.zeros(3), np.zeros(3))
 
 
 #: Loop counters carried from tick to tick by whoever owns the clock.
@@ -312,8 +315,8 @@ def loop_tick(args, lc, work, now, imposed):
     if c_i8[CT.stop] != 0 or (c_i8[CT.max_ticks] >= 0 and tick >= c_i8[CT.max_ticks]):
         env |= faults.SHUTDOWN
     live = now < c_i8[CT.ext_expiry_ns]
-    for i in range(3):
-        ext[i] = c_f8[CT.ext_force + i] if live else 0.0
+    for i in range(3):  # the remote force and a coupling's: the record keeps their sum (f_ext)
+        ext[i] = (c_f8[CT.ext_force + i] if live else 0.0) + work.coupled[i]
 
     row = head[0] % ring_f8.shape[0]
     flags = servo_tick(servo, scene, tick, env, ext, ring, row)
@@ -352,7 +355,22 @@ def run_loop(args):
 
 
 @njit(cache=True, nogil=True)
-def run_rig(rig, groups):
+def _coupling(rig, lcs, params, state, pulls):
+    """The coupling's force on each device this period into ``pulls`` (n, 3) N, from the
+    master's and the slave's last ticks (rendering/coupling.py); none until both have ticked."""
+    pulls[:] = 0.0
+    m, sl = int(params[CP.master]), int(params[CP.slave])
+    if m < 0 or lcs[m, LC.tick] == 0 or lcs[sl, LC.tick] == 0:
+        return
+    lm, ls_ = rig[m].servo.ls, rig[sl].servo.ls
+    ring_m = rig[m].ring
+    last = (ring_m.head[0] - 1) % ring_m.i8.shape[0]
+    couple(params, state, lm[LS.x : LS.x + 3], lm[LS.xdot : LS.xdot + 3], ring_m.i8[last, T.buttons],
+           ls_[LS.x : LS.x + 3], ls_[LS.xdot : LS.xdot + 3], ls_[LS.out + rf.OUT.force : LS.out + rf.OUT.force + 3], pulls[m], pulls[sl])  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def run_rig(rig, groups, coupling, coupling_state):
     """Run ticks of every device of ``rig`` (a tuple of LoopArgs of one type, one per device: one
     driver kind; numba's literal_unroll over them crashed after ~1,600 ticks) on one clock,
     as OpenHaptics' scheduler runs every device in one callback: at each deadline, each device's
@@ -361,9 +379,15 @@ def run_rig(rig, groups):
 
     ``groups`` (n,) int64, each device's fault group: a fault that zeroed one device's force
     (faults.GROUP_SPREAD) sets faults.GROUP, which zeroes the force too, on the others of its
-    group: in the same tick on those after it in ``rig``, in the next on those before. The loop
-    ends once every device is done; returns the first's ticks."""
+    group: in the same tick on those after it in ``rig``, in the next on those before.
+
+    ``coupling`` (rendering/coupling.py PARAMS) may couple two of the devices, master and slave:
+    each period their coupling forces, from both devices' last ticks, join each one's remote
+    force (``ext``, recorded as ``f_ext``), so a re-simulation gets them from the record;
+    ``coupling_state`` is its STATE. The loop ends once every device is done; returns the
+    first's ticks."""
     s, n = scratch(), len(rig)
+    pulls = np.zeros((n, 3))
     lcs = np.zeros((n, N_LOOP_COUNTERS), dtype=np.int64)
     spread = np.zeros(n, dtype=np.int64)  # each device's last tick's own zeroing faults
     done = np.zeros(n, dtype=np.bool_)
@@ -373,9 +397,11 @@ def run_rig(rig, groups):
         loop_start(rig[i].servo.control, lcs[i], now)
     while True:
         now = wait_until(lcs[0, LC.deadline], clock.i8[CT.spin_ns], s.ts)
+        _coupling(rig, lcs, coupling, coupling_state, pulls)
         for i in range(n):
             args = rig[i]
             if not done[i]:
+                s.coupled[:] = pulls[i]
                 imposed = 0
                 for j in range(n):
                     if j != i and groups[j] == groups[i] and spread[j] != 0:

@@ -31,7 +31,7 @@ ARRAYS = ("servo.driver.state", "servo.driver.params", "servo.driver.table", "se
           *(f"geometry.{side}.{field}" for side in ("shared", "private")
             for field in ("meta.f8", "meta.i8", "near", "materials", "effects")),
           *(f"geometry.arena.{field}" for field in Mesh._fields), "geometry.every",
-          "ring.f8", "ring.i8", "ring.head", "lc", "ts", "ext")  # fmt: skip
+          "ring.f8", "ring.i8", "ring.head", "lc", "ts", "ext", "coupled")  # fmt: skip
 #: Each array's entry by its path, dots as underscores: ``A.servo_control_f8``.
 A = namedtuple("Arrays", [path.replace(".", "_") for path in ARRAYS])(*range(len(ARRAYS)))
 T_KIND = 0  # the table's first word: the driver's kind
@@ -118,7 +118,7 @@ def scheduled_tick(user, stop, imposed):
                       _a3(t, A.geometry_arena_lo, f8), _a3(t, A.geometry_arena_hi, f8), _a3(t, A.geometry_arena_trees, i8)),
                  _a1(t, A.geometry_every, i8)),
         RingArrays(_a2(t, A.ring_f8, f8), _a2(t, A.ring_i8, i8), _a1(t, A.ring_head, i8)))  # fmt: skip
-    lc, work = _a1(t, A.lc, i8), L.Scratch(_a1(t, A.ts, i8), _a1(t, A.ext, f8))
+    lc, work = _a1(t, A.lc, i8), L.Scratch(_a1(t, A.ts, i8), _a1(t, A.ext, f8), _a1(t, A.coupled, f8))
     now = monotonic_ns(work.ts)
     if control.i8[L.CT.running] == 0:
         L.loop_start(control, lc, now)
@@ -138,7 +138,7 @@ class ScheduledLoop:
     def __init__(self, args: L.LoopArgs):
         self.control = args.servo.control
         self.lc = np.zeros(L.N_LOOP_COUNTERS, dtype=np.int64)
-        arrays = dict(leaves(args)) | {"lc": self.lc, "ts": np.zeros(2, dtype=np.int64), "ext": np.zeros(3)}
+        arrays = dict(leaves(args)) | {"lc": self.lc, "ts": np.zeros(2, dtype=np.int64), "ext": np.zeros(3), "coupled": np.zeros(3)}
         kind = arrays.pop("servo.driver.kind")
         assert set(arrays) == set(ARRAYS), set(arrays) ^ set(ARRAYS)  # the table names every array the loop takes
         self.table = np.zeros(N_TABLE, dtype=np.int64)
