@@ -18,6 +18,7 @@ chunk flush takes 3-7 ms (measured), and it must hold up neither the loop nor th
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import threading
 import time
@@ -189,8 +190,10 @@ class Recorder:
             for k, s in enumerate(self.servers):
                 self.writer.scene(now, s.scene, k)
                 self.writer.log(now, "info", f"started: scene {s.scene.name!r}, driver {s.driver.name}, {1e9 / s.period_ns:g} Hz", k)
-        except OSError as e:  # a full disk from the first bytes on: the recording stops, the run goes on
-            self.error = e
+        except OSError as e:
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise  # no file to write to: the run does not start
+            self.error = e  # a full disk from the first bytes on: the recording stops, the run goes on
             return
         self._notes = [s.notes.reader() for s in self.servers]
         self._thread.start()
