@@ -267,6 +267,11 @@ class BaseConfig:
     position: tuple[float, float, float] = setting((0.0, 0.0, 0.0), doc="the base frame's origin in the scene (m)")
     yaw: float = setting(0.0, ge=-2 * math.pi, le=2 * math.pi, doc="the base frame's turn about the scene's Y axis (rad); pi faces the default device")
 
+    @property
+    def placed(self) -> bool:
+        """Whether the base is anywhere but the scene's origin."""
+        return self != BaseConfig()
+
     def pose(self):
         """(12,) kinematics.BASE_POSE, as the servo loop takes it."""
         return kinematics.base_pose(self.position, self.yaw)
@@ -333,7 +338,7 @@ class Config:
     devices: tuple[DeviceEntry, ...] = ()
 
     def problems(self) -> list[tuple[str, str]]:
-        if self.devices and self.base != BaseConfig():
+        if self.devices and self.base.placed:
             return [("base", "places the one device: with [devices], each has its own [devices.<name>.base]")]
         return self._teleop_problems()
 

@@ -470,7 +470,7 @@ def analyze(path: str | Path, out_dir: str | Path, device_name: str | None = Non
     records, _, metadata = read(path, device_name)
     config = recorded_config(metadata, str(path))
     device = config.device
-    placed = config.base != type(config.base)()
+    placed = config.base.placed
     if placed:  # the models, and so the figures, are the device's own frame's
         records = in_base_frame(records, config.base.pose())
     time_base = "tick" if config.driver.kind == "sim" else "t_ns"

@@ -34,7 +34,7 @@ def place(config, several: bool = False) -> tuple | None:
     is placed by a base pose or one of ``several``; None for one device at the scene's origin,
     whose base is the scene's frame."""
     base = config.base
-    return (base.position, base.yaw) if several or base != type(base)() else None
+    return (base.position, base.yaw) if several or base.placed else None
 
 
 def shown(config, several: bool = False) -> Shown:

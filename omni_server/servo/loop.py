@@ -357,8 +357,8 @@ def run_loop(args):
 @njit(cache=True, nogil=True)
 def _coupling(rig, lcs, params, state, pulls):
     """The coupling's force on each device this period into ``pulls`` (n, 3) N, from the
-    master's and the slave's last ticks (rendering/coupling.py); none until both have ticked."""
-    pulls[:] = 0.0
+    master's and the slave's last ticks (rendering/coupling.py); none (its zeros) until both
+    have ticked."""
     m, sl = int(params[CP.master]), int(params[CP.slave])
     if m < 0 or lcs[m, LC.tick] == 0 or lcs[sl, LC.tick] == 0:
         return
