@@ -9,7 +9,7 @@ Files are read with ``git show REV:path`` and listed with ``git ls-tree -r --nam
 files from disk. Standard library only. What is counted:
 
 1. Entry points: the parameters (every kind, ``self`` included) of each def named servo_tick,
-   render, loop_tick, run_loop or resimulate anywhere in omni_server/ (one row per place it is defined;
+   render, loop_tick, run_rig or resimulate anywhere in omni_server/ (one row per place it is defined;
    methods are named Class.method); the width of the tuple ``Server._args`` returns, and of the
    ARRAYS tuple in drivers/openhaptics.py: literal elements plus starred ones expanded where the
    source says how wide they are (``*x.arrays()``: the tuple every def ``arrays`` returns;
@@ -156,7 +156,7 @@ def tuple_width(t: ast.Tuple, modules: dict[str, ast.Module]) -> str:
 
 def entry_points(tree: Tree) -> dict[str, str]:
     modules, rows = tree.modules(), {}
-    for fname in ("servo_tick", "render", "loop_tick", "run_loop", "resimulate"):
+    for fname in ("servo_tick", "render", "loop_tick", "run_rig", "resimulate"):
         for module, m in modules.items():
             for q, f in defs(m):
                 if q.split(".")[-1] == fname and not isinstance(f, ast.ClassDef):

@@ -8,11 +8,13 @@ usage, and each ``OmniError`` subclass its own (see ``errors.py``). Every error 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
 import signal
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -479,6 +481,31 @@ def _resimulate(args) -> int:
     return 0
 
 
+def _cmd_router(config: Config, args) -> int:
+    """A zenoh router, for two sides of a teleoperation pair (or any clients) on different
+    network segments: each connects to it, and it forwards between them."""
+    import zenoh
+
+    from .transport.session import session_config, zenoh_reason
+
+    args.listen = args.listen or ["tcp/127.0.0.1:7447"]
+    zc = dataclasses.replace(config.zenoh, config_file="", mode="router", listen=tuple(args.listen), connect=(), multicast_scouting=False)
+    try:
+        session = zenoh.open(session_config(zc, listen=True))
+    except zenoh.ZError as e:
+        raise ConfigError("command line", "--listen", f"zenoh could not open a router: {zenoh_reason(e)}") from None
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    print(f"zenoh router on {', '.join(args.listen)}", flush=True)
+    try:
+        stop.wait(args.duration)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        session.close()
+    return 0
+
+
 def _cmd_bench(config: Config, args) -> int:
     from . import bench
 
@@ -569,6 +596,12 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--device", metavar="NAME", type=_device_name, help="which device of a recording of several")
     an.add_argument("--out", default="analysis", help="output folder (default: %(default)s)")
     an.set_defaults(handler=_cmd_analyze)
+
+    ro = commands.add_parser("router", help="run a zenoh router, for sides of a teleoperation pair on different networks")
+    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")  # fmt: skip
+    ro.add_argument("--duration", type=SECONDS, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    ro.set_defaults(handler=_cmd_router)
 
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))

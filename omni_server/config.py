@@ -243,11 +243,23 @@ NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 @dataclass(frozen=True)
 class TeleopConfig:
-    """``[teleop]``: two devices of one server coupled, a master the hand holds and a slave it
-    moves (rendering/coupling.py), inside the servo tick, with no delay."""
+    """``[teleop]``: a master device the hand holds coupled to a slave it moves
+    (rendering/coupling.py). Local: both devices of this server's ``[devices]``, named by
+    ``master`` and ``slave``, coupled inside the servo tick with no delay. Remote: this server's
+    one device is the ``role`` side, its ``peer`` a device of another server, and each tick's
+    sample goes over a zenoh session of the link's own (transport/teleop.py), through a router
+    when ``connect`` names one; the channel is kept passive (``tdpa``)."""
 
-    master: str = setting("", doc="the master device's name, of [devices] (empty: no coupling)")
-    slave: str = setting("", doc="the slave device's name, of [devices]")
+    master: str = setting("", doc="local: the master device's name, of [devices] (empty: no coupling)")
+    slave: str = setting("", doc="local: the slave device's name, of [devices]")
+    role: str = setting("", choices=("", "master", "slave"), doc="remote: this server's device's side (empty: not remote)")
+    peer: str = setting("", doc="remote: the other side's device name, its [zenoh] device (keys <prefix>/<peer>/teleop)")
+    mode: str = setting("peer", choices=("peer", "client"), doc="remote: the link's zenoh session mode (client: all through the router)")
+    listen: tuple[str, ...] = setting((), doc="remote: endpoints the link listens on (the side the other connects to)")
+    connect: tuple[str, ...] = setting((), doc="remote: endpoints the link connects to: the peer's listen, or a router")
+    timeout_ms: float = setting(100.0, gt=0.0, le=10000.0, doc="remote: no sample this long and the coupling ramps out (ms)")
+    ramp_s: float = setting(0.5, ge=0.0, le=10.0, doc="remote: the coupling ramps in and out over this long (s)")
+    tdpa: bool = setting(True, doc="remote: the channel's time-domain passivity controller (off only to compare)")
     architecture: str = setting("position-position", choices=("position-position", "position-force"),
                                 doc="position-position: the master feels the coupling spring; position-force: the slave's environment force")  # fmt: skip
     stiffness: float = setting(150.0, ge=0.0, doc="the coupling spring (N/m), at most both devices' max_stiffness")
@@ -255,6 +267,10 @@ class TeleopConfig:
     position_scale: float = setting(1.0, gt=0.0, le=10.0, doc="slave motion per master motion")
     force_scale: float = setting(1.0, ge=0.0, le=10.0, doc="master force per slave force")
     clutch_button: int = setting(2, ge=0, le=3, doc="the master's buttons that decouple while held, as bits (1 grey, 2 white; 0: none)")
+
+    @property
+    def remote(self) -> bool:
+        return bool(self.role)
 
 
 @dataclass(frozen=True)
@@ -344,6 +360,10 @@ class Config:
 
     def _teleop_problems(self) -> list[tuple[str, str]]:
         t = self.teleop
+        if t.remote:
+            return self._remote_teleop_problems()
+        if t.peer:
+            return [("teleop.peer", "names a remote side's peer: set teleop.role too, master or slave")]
         if not (t.master or t.slave):
             return []
         entries = {e.name: e for e in self.devices}
@@ -352,11 +372,26 @@ class Config:
                 return [(key, f"names no device of [devices]: {shown(name)} (they are {', '.join(entries) or 'none'})")]
         if t.master == t.slave:
             return [("teleop.slave", "a device cannot be its own slave")]
-        pair = (entries[t.master].device, entries[t.slave].device)
+        return self._gain_problems((entries[t.master].device, entries[t.slave].device), "the coupled devices'")
+
+    def _remote_teleop_problems(self) -> list[tuple[str, str]]:
+        t = self.teleop
+        if t.master or t.slave:
+            return [("teleop.role", "a remote side couples this server's one device: leave teleop.master and teleop.slave empty")]
+        if self.devices:
+            return [("teleop.role", "a remote side is this server's one device: not with [devices]")]
+        if not t.peer or t.peer == self.zenoh.device or any(c in t.peer for c in "/*$?#"):
+            return [("teleop.peer", f"must name the other side's device, not this one ({shown(self.zenoh.device)}), without '/' or wildcards, got {shown(t.peer)}")]
+        if not (t.listen or t.connect):
+            return [("teleop.connect", "the link needs an endpoint: connect to the peer's listen or to a router, or listen for the peer")]
+        return self._gain_problems((self.device,), "the device's")
+
+    def _gain_problems(self, devices, whose: str) -> list[tuple[str, str]]:
+        t = self.teleop
         for key, value, limit in (("teleop.stiffness", t.stiffness, "max_stiffness"), ("teleop.damping", t.damping, "max_damping")):
-            bound = min(getattr(d, limit) for d in pair)
+            bound = min(getattr(d, limit) for d in devices)
             if value > bound:
-                return [(key, f"{value:g} exceeds the coupled devices' {limit}, {bound:g}")]
+                return [(key, f"{value:g} exceeds {whose} {limit}, {bound:g}")]
         return []
 
     def device_entries(self) -> tuple[DeviceEntry, ...]:

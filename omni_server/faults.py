@@ -42,6 +42,12 @@ ALL_OBJECTS = 1 << 13
 #: Another device of this one's fault group (``devices.<name>.group``) had a fault that zeroed
 #: its force last tick: a teleoperation pair stops together.
 GROUP = 1 << 14
+#: Remote teleoperation: no sample from the peer for ``teleop.timeout_ms``, or the peer says its
+#: device is down; the coupling ramps out (informational: the scene's own force goes on).
+TELEOP_LINK = 1 << 15
+#: Remote teleoperation: the channel's passivity controller damped the coupling this tick, so this
+#: side gave out no more energy than the peer put in (informational).
+TDPA = 1 << 16
 
 ZEROING = NONFINITE | VELOCITY_LIMIT | GEOMETRY_EXHAUSTED | GEOMETRY_STALE | DRIVER_ERROR | OVERRUN | EDGE_DEAD | GROUP
 #: What a device's fault passes on to the others of its group: its own faults, not theirs.

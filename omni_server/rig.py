@@ -23,17 +23,18 @@ import numpy as np
 
 from .config import Config, DeviceEntry, TeleopConfig
 from .errors import ConfigError, OmniError
-from .rendering.coupling import ARCHITECTURES, coupling_params
-from .server import Server
+from .server import Server, teleop_coupling
 
 def device_config(config: Config, entry: DeviceEntry) -> Config:
     """The configuration of one device of ``config``: its own device and driver tables, base pose,
     scene if it has one, and its name in the zenoh keys; the rest (servo, control, ...) is every
     device's, but for ``[teleop]``, which couples two of them."""
     scene = replace(config.scene, path=entry.scene) if entry.scene else config.scene
-    # The coupling is the rig's: a device's record keeps its force (f_ext).
+    # A local coupling is the rig's: a device's record keeps its force (f_ext). A remote side is
+    # the one device's, whose server sends its samples.
+    teleop = config.teleop if config.teleop.remote else TeleopConfig()
     return replace(config, device=entry.device, driver=entry.driver, base=entry.base, scene=scene,
-                   zenoh=replace(config.zenoh, device=entry.name), devices=(), teleop=TeleopConfig())  # fmt: skip
+                   zenoh=replace(config.zenoh, device=entry.name), devices=(), teleop=teleop)  # fmt: skip
 
 
 def fault_groups(entries: tuple[DeviceEntry, ...], teleop: TeleopConfig = TeleopConfig()) -> np.ndarray:
@@ -46,16 +47,6 @@ def fault_groups(entries: tuple[DeviceEntry, ...], teleop: TeleopConfig = Teleop
         names = [e.name for e in entries]
         groups[groups == groups[names.index(teleop.master)]] = groups[names.index(teleop.slave)]
     return groups
-
-
-def coupling(config: Config) -> np.ndarray:
-    """The coupling of ``[teleop]`` (rendering/coupling.py PARAMS), by the devices' indices."""
-    t = config.teleop
-    if not t.master:
-        return coupling_params()
-    names = [e.name for e in config.device_entries()]
-    return coupling_params(names.index(t.master), names.index(t.slave), ARCHITECTURES[t.architecture], t.stiffness, t.damping,
-                           t.position_scale, t.force_scale, t.clutch_button)  # fmt: skip
 
 
 #: The keys of a device's own tables: an error in one names the device's (``devices.left.driver...``).
@@ -83,7 +74,7 @@ class Rig:
         self.leader, self.followers = self.servers[0], self.servers[1:]
         if config.teleop.master and self.leader.driver.owns_clock:
             raise ConfigError("config", "teleop.master", f"the {self.leader.driver.name} driver's devices cannot be coupled yet: its scheduler runs them")
-        self.leader.lead(self.followers, fault_groups(entries, config.teleop), coupling(config))
+        self.leader.lead(self.followers, fault_groups(entries, config.teleop), teleop_coupling(config))
         self.failed: OmniError | None = None
 
     # What run_in_foreground reads of a server: the first device's.

@@ -29,7 +29,7 @@ from .errors import ConfigError, OmniError, SceneError
 from .lifecycle import Lifecycle, Step
 from .notes import Notes
 from .scene import SceneLimits, load_scene
-from .rendering.coupling import N_COUPLING_STATE, coupling_params
+from .rendering.coupling import ARCHITECTURES, CP, LOCAL, ROLES, coupling_params, coupling_state, peer_link
 from .servo import clock
 from .servo import loop as L
 from .servo.edge import Edge, Feeder, Sink, Stats
@@ -52,6 +52,22 @@ def resolve(path: str, config_dir: Path | None) -> Path:
         if (base / p).exists():
             return base / p
     return p
+
+
+def teleop_coupling(config: Config) -> np.ndarray:
+    """The coupling of ``[teleop]`` (rendering/coupling.py PARAMS), by the devices' indices; a
+    remote side's own device is index 0, its peer -1."""
+    t = config.teleop
+    if t.remote:
+        master, slave = (0, -1) if t.role == "master" else (-1, 0)
+        remote = {"role": ROLES[t.role], "timeout": t.timeout_ms * 1e-3, "ramp": t.ramp_s, "tdpa": t.tdpa}
+    elif t.master:
+        names = [e.name for e in config.device_entries()]
+        master, slave, remote = names.index(t.master), names.index(t.slave), {}
+    else:
+        return coupling_params()
+    return coupling_params(master, slave, ARCHITECTURES[t.architecture], t.stiffness, t.damping, t.position_scale, t.force_scale,
+                           t.clutch_button, **remote)  # fmt: skip
 
 
 class Server(ServerCommands):
@@ -106,8 +122,12 @@ class Server(ServerCommands):
         self.failed: OmniError | None = None  # the failure that stopped the run, if one did
         self._followers: list[Server] = []  # servers of other devices whose loops this one's runs (lead)
         self._groups = None
-        self._coupling = coupling_params()  # no coupling (lead)
-        self.coupling_state = np.zeros(N_COUPLING_STATE)
+        self.coupling_state = coupling_state()
+        self.link = peer_link()  # a remote teleoperation peer's samples (transport/teleop.py)
+        # A remote side's coupling is its own; a local pair's is set by the rig (lead).
+        if config.teleop.remote and self.driver.owns_clock:
+            raise ConfigError("config", "teleop.role", f"the {self.driver.name} driver's device cannot be coupled yet: its scheduler runs it")
+        self.lead([], np.zeros(1, dtype=np.int64), teleop_coupling(config) if config.teleop.remote else None)
         self.several = False  # one of several devices of one loop (lead): shown under its name
         self.zenoh_session = None  # a session to share, set by a rig: the leading device's bridge's
         self.view_server = None  # the same for the Foxglove view (transport/foxglove.py ViewServer)
@@ -138,7 +158,9 @@ class Server(ServerCommands):
         them, if given. A driver that keeps its own clock runs them all in its scheduler's one
         callback instead."""
         self._followers, self._groups = followers, groups
-        self._coupling = coupling_params() if coupling is None else coupling
+        self._coupling = coupling_params() if coupling is None else coupling.copy()
+        if self.remote:  # the channel's damper is held to the device's own bound
+            self._coupling[CP.max_damping] = self.control.f8[L.CT.max_damping]
         for server in self.devices():
             server.several = len(followers) > 0
 
@@ -149,6 +171,11 @@ class Server(ServerCommands):
         self.lifecycle.run("configure", [Step("servo loop", self.ring.prefault)])
         self.lifecycle.run("activate", self._activation())
 
+    @property
+    def remote(self) -> bool:
+        """Whether this server's device is one side of a remote teleoperation pair."""
+        return self._coupling[CP.role] != LOCAL
+
     def _rig(self) -> tuple:
         return (self._args(), *(f._args() for f in self._followers))
 
@@ -156,21 +183,16 @@ class Server(ServerCommands):
         """The loop, on the servo thread: on the device's own clock or the loop's, with the
         devices it leads; the ticks run."""
         if self.driver.owns_clock:
-            groups = self._groups if self._followers else np.zeros(1, dtype=np.int64)
-            return self.driver.run_scheduled([(s.driver, ScheduledLoop(s._args())) for s in self.devices()], groups)
-        if self._followers:
-            return L.run_rig(self._rig(), self._groups, self._coupling, self.coupling_state)
-        return L.run_loop(self._args())
+            return self.driver.run_scheduled([(s.driver, ScheduledLoop(s._args())) for s in self.devices()], self._groups)
+        return L.run_rig(self._rig(), self._groups, self._coupling, self.coupling_state, self.link)
 
     def compile(self) -> float:
         """Compile (or load from cache) the loop for these arguments; returns the seconds it took."""
         t0 = time.perf_counter()
         if self.driver.owns_clock:
             pass  # its scheduler's callback and the loop's tick are compiled (cfuncs) on import
-        elif self._followers:
-            L.run_rig.compile(tuple(numba.typeof(a) for a in (self._rig(), self._groups, self._coupling, self.coupling_state)))
         else:
-            L.run_loop.compile((numba.typeof(self._args()),))
+            L.run_rig.compile(tuple(numba.typeof(a) for a in (self._rig(), self._groups, self._coupling, self.coupling_state, self.link)))
         return time.perf_counter() - t0
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import Config, FoxgloveConfig, RecordingConfig, Ros2Config, ZenohConfig
+from .config import Config, FoxgloveConfig, RecordingConfig, Ros2Config, TeleopConfig, ZenohConfig
 from .outputs import output_file
 
 #: The commands that run sinks.
@@ -125,6 +125,12 @@ SINKS: dict[str, Entry] = {
     "ros2": Entry(
         "omni_server.transport.ros2_node:Ros2Node", frozenset(COMMANDS), settings=Ros2Config,
         enabled=lambda config, args: config.ros2.enabled, arguments=lambda config, args: {"rc": config.ros2, "replay": args.command == "replay"},
+    ),
+    "teleop": Entry(
+        "omni_server.transport.teleop:TeleopLink", frozenset({"run"}), settings=TeleopConfig,
+        enabled=lambda config, args: config.teleop.remote, arguments=lambda config, args: {"tc": config.teleop},
+        announce=lambda link, config: f"teleoperation: {config.teleop.role} of {link.peer_key}, on {link.key}",
+        report=lambda link: link.report(),
     ),
     "recording": Entry(
         "omni_server.recording.writer:Recorder", frozenset({"run"}), settings=RecordingConfig, attach=SERVICE,

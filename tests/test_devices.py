@@ -20,7 +20,7 @@ from omni_server import kinematics as kin
 from omni_server.config import Config, config_from_table, load_config
 from omni_server.drivers.sim import SimDriver
 from omni_server.errors import ConfigError
-from omni_server.rendering.coupling import N_COUPLING_STATE, coupling_params
+from omni_server.rendering.coupling import coupling_params, coupling_state, peer_link
 from omni_server.recording.reader import RecordingError, read
 from omni_server.recording.resim import Resimulation, compare, recorded_config
 from omni_server.scene import load_scene_text
@@ -146,7 +146,7 @@ def rig(scripts: list[str], groups: list[int], scenes=None, bases=None, **faults
         server.feed.refresh()  # the scene's words, as the scene thread would give them
         server.control.i8[L.CT.max_ticks] = int(SECONDS * 1000)
         servers.append(server)
-    ticks = L.run_rig(tuple(s._args() for s in servers), np.array(groups, dtype=np.int64), coupling_params(), np.zeros(N_COUPLING_STATE))
+    ticks = L.run_rig(tuple(s._args() for s in servers), np.array(groups, dtype=np.int64), coupling_params(), coupling_state(), peer_link())
     assert ticks > SECONDS * 1000, ticks  # and the ramp out
     return [s.ring.records[: s.ring.head[0]] for s in servers]
 

@@ -16,7 +16,7 @@ from omni_server import faults
 from omni_server.rendering import bvh
 from omni_server.rendering import force as rf
 from omni_server.rendering import layout as L
-from omni_server.rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control
+from omni_server.rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control, passivity_scene
 from omni_server.rendering.proxy import SKIN
 from omni_server.rendering.safety import N_SAFETY_STATE, SS, apply_safety, safety_params
 
@@ -432,7 +432,8 @@ def sampled_wall(stiffness, controller, ticks=3000, dt=DT, max_damping=50.0):
     for i in range(ticks):
         f = np.array([held, 0.0, 0.0])  # computed from the last sample, as a 1-tick-late device
         passivity_control(f, np.array([x[i], 0.0, 0.0]), np.array([v[i], 0.0, 0.0]), dt, max_damping if controller else 0.0, state)
-        passivity_applied(f, state)
+        passivity_scene(f, state)
+        passivity_applied(f, f, state)
         energy.append(state[0])
         forces.append(f[0])
         held = -stiffness * x[i]
@@ -459,6 +460,7 @@ def test_passivity_controller_leaves_a_passive_damper_alone():
         f = -2.0 * v
         expect = f.copy()
         assert passivity_control(f, np.array([x, 0.0, 0.0]), v, DT, 5.0, state) == 0.0
-        passivity_applied(f, state)
+        passivity_scene(f, state)
+        passivity_applied(f, f, state)
         np.testing.assert_array_equal(f, expect)
     assert state[0] > 0

@@ -9,7 +9,7 @@ from omni_server import kinematics as kin
 from omni_server.config import DeviceEntry, TeleopConfig, config_from_table, load_config
 from omni_server.drivers.sim import SimDriver
 from omni_server.errors import ConfigError
-from omni_server.rendering.coupling import ARCHITECTURES, N_COUPLING_STATE, coupling_params, couple
+from omni_server.rendering.coupling import ARCHITECTURES, N_COUPLING_STATE, coupling_params, coupling_state, couple, peer_link
 from omni_server.rig import fault_groups
 from omni_server.scene import load_scene_text
 from omni_server.server import Server
@@ -63,7 +63,7 @@ def couple_run(architecture="position-position", damping=B, **master_faults):
     groups = fault_groups((DeviceEntry("m"), DeviceEntry("s")), TeleopConfig(master="m", slave="s"))
     assert groups[0] == groups[1], "a teleoperation pair stops together"
     params = coupling_params(0, 1, ARCHITECTURES[architecture], K, damping, 1.0, 1.0, 2)
-    L.run_rig(tuple(s._args() for s in servers), groups, params, np.zeros(N_COUPLING_STATE))
+    L.run_rig(tuple(s._args() for s in servers), groups, params, coupling_state(), peer_link())
     m, s = (server.ring.records[: server.ring.head[0]] for server in servers)
     n = min(len(m), len(s))
     return m[:n], s[:n], servers[0].safety[L.SP.max_force]

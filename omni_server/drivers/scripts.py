@@ -133,20 +133,25 @@ MAX_SCRIPT_BYTES = 50_000_000
 
 
 def from_csv(path: str) -> np.ndarray:
-    """Rows of t, x, y, z (s, m); a header line is allowed."""
+    """Rows of t, x, y, z (s, m) and, if a fifth column is there, the stylus buttons held from
+    that row on (bits: 1 grey, 2 white); a header line is allowed."""
     text = read_text(path, partial(ConfigError, path, "driver.sim.script_file"), MAX_SCRIPT_BYTES, "a script file may be")
     data = [r for r in csv.reader(io.StringIO(text, newline="")) if r and not r[0].strip().startswith("#")]
     if data and not _is_number(data[0][0]):
         data = data[1:]
     try:
-        table = np.array([[float(v) for v in r[:4]] for r in data])
+        table = np.array([[float(v) for v in r[:5]] for r in data])
     except ValueError as e:
-        raise ConfigError(path, "driver.sim.script_file", f"not a CSV of numbers t, x, y, z: {e}") from None
-    if table.ndim != 2 or table.shape[1] != 4 or len(table) == 0 or not np.isfinite(table).all():
-        raise ConfigError(path, "driver.sim.script_file", "needs rows of 4 finite numbers: t, x, y, z")
+        raise ConfigError(path, "driver.sim.script_file", f"not a CSV of numbers t, x, y, z[, buttons]: {e}") from None
+    if table.ndim != 2 or table.shape[1] not in (4, 5) or len(table) == 0 or not np.isfinite(table).all():
+        raise ConfigError(path, "driver.sim.script_file", "needs rows of 4 or 5 finite numbers, all alike: t, x, y, z[, buttons]")
     if np.any(np.diff(table[:, 0]) < 0):
         raise ConfigError(path, "driver.sim.script_file", "times must not decrease")
-    return np.concatenate([table, np.zeros((len(table), 1))], axis=1)
+    if table.shape[1] == 4:
+        return np.concatenate([table, np.zeros((len(table), 1))], axis=1)
+    if not np.isin(table[:, 4], (0, 1, 2, 3)).all():
+        raise ConfigError(path, "driver.sim.script_file", "buttons must be 0 to 3 (bits: 1 grey, 2 white)")
+    return table
 
 
 def _is_number(text: str) -> bool:

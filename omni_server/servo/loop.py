@@ -16,7 +16,8 @@ driver's arrays, the words shared with the shell (``control`` below, the safety 
 arena, servo/shared.py) and the ring. Three layers:
 ``servo_tick`` is steps 1-6 and the record without a clock (``recording.resim`` replays a
 recording through it); ``loop_tick`` adds the watchdogs, the geometry exchange and the ring;
-``run_loop`` adds the clock. A device whose own scheduler keeps the time calls ``loop_tick``
+``run_rig`` adds the clock, for one device or several, and a teleoperation coupling. A device
+whose own scheduler keeps the time calls ``loop_tick``
 from its callback instead (``drivers/openhaptics.py``).
 """
 
@@ -34,13 +35,13 @@ from ..words import Layout, Words, f8, i8
 from ..drivers.base import READ_OK, DriverIO
 from ..drivers.dispatch import driver_read, driver_write
 from ..rendering import force as rf
-from ..rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control
-from ..rendering.coupling import CP, couple
+from ..rendering.passivity import N_PASSIVITY_STATE, passivity_applied, passivity_control, passivity_scene
+from ..rendering.coupling import CP, IN_USE, INBOX, LOCAL, MASTER, PS, SCRATCH, couple, remote_couple
 from ..rendering.safety import N_SAFETY_STATE, SP, SS, apply_safety
 from .record import T
 from .clock import monotonic_ns, next_deadline, wait_until
 from ..rendering.layout import N_COVER
-from .shared import GM, Geometry, RingArrays, feedback_publish, ring_publish, scene_view, take_geometry
+from .shared import GM, Geometry, RingArrays, feedback_publish, fence, ring_publish, scene_view, take_geometry
 
 #: The loop's control words: written by the shell (commands) down to ``vel_alpha``, by the loop
 #: (status) from ``running`` on.
@@ -77,7 +78,8 @@ EXIT_STOP = 2
 #: a re-simulation takes them from the recording). GEOMETRY_STALE is set only in recordings of
 #: versions whose loop waited on the scene thread; their re-simulation obeys it too. ALL_OBJECTS
 #: changes nothing but itself: a re-simulation, which always renders on every object, copies it.
-ENVIRONMENT = faults.GEOMETRY_STALE | faults.EDGE_DEAD | faults.OVERRUN | faults.SHUTDOWN | faults.ALL_OBJECTS | faults.GROUP
+ENVIRONMENT = (faults.GEOMETRY_STALE | faults.EDGE_DEAD | faults.OVERRUN | faults.SHUTDOWN | faults.ALL_OBJECTS | faults.GROUP
+               | faults.TELEOP_LINK | faults.TDPA)
 
 #: Loop state carried from tick to tick, and the tick's working vectors.
 LOOP_STATE = Layout("LoopState",
@@ -215,11 +217,14 @@ def servo_tick(servo, scene, tick, env, ext, rec, row):
     rf.render(x, xdot, rf.World(mesh, materials, effects, meta.i8[GM.n_effects]), objects, n_objects, max_slide, rstate, rout)
     flags |= int(rout[rf.OUT.flags])
 
-    # 4. safety: remote force, passivity, then the safety kernel
+    # 4. safety: passivity on the scene's force, the remote force, then the safety kernel
     for i in range(3):
-        force[i] = rout[rf.OUT.force + i] + ext[i]
+        force[i] = rout[rf.OUT.force + i]
     if c_i8[CT.passivity] != 0.0 and passivity_control(force, x, xdot, dt, c_f8[CT.max_damping], pstate) > 0.0:
         flags |= faults.PASSIVITY
+    passivity_scene(force, pstate)
+    for i in range(3):
+        force[i] += ext[i]
     if new_scene:
         # Never a kick: the force starts from the last one sent and ramps to the new scene's.
         sent = math.sqrt(safe_force[0] ** 2 + safe_force[1] ** 2 + safe_force[2] ** 2)
@@ -227,7 +232,7 @@ def servo_tick(servo, scene, tick, env, ext, rec, row):
         if wanted > sent:
             sstate[SS.gain] = min(sstate[SS.gain], sent / wanted)
     flags = apply_safety(force, x, xdot, flags, safety, sstate, safe_force)
-    passivity_applied(safe_force, pstate)
+    passivity_applied(force, safe_force, pstate)
 
     # 5-6. torques to the driver
     kin.torques_into(J, safe_force, tau)
@@ -336,41 +341,54 @@ def loop_tick(args, lc, work, now, imposed):
 
 
 @njit(cache=True, nogil=True)
-def run_loop(args):
-    """Run ticks of ``args`` (LoopArgs) at absolute deadlines (busy-wait, or sleep then spin)
-    until a stop request has ramped the force out or ``max_ticks`` is reached.
-
-    Returns the number of ticks run. Never raises: every failure becomes a flag in the record.
-    """
-    control, s = args.servo.control, scratch()
-    lc = np.zeros(N_LOOP_COUNTERS, dtype=np.int64)
-    loop_start(control, lc, monotonic_ns(s.ts))
-    while True:
-        now = wait_until(lc[LC.deadline], control.i8[CT.spin_ns], s.ts)
-        if loop_tick(args, lc, s, now, 0):
-            break
-        # One preemption is one late tick; a streak means the loop itself cannot keep up.
-        lc[LC.deadline] = next_deadline(lc[LC.deadline], now, control.i8[CT.period_ns])
-    return lc[LC.tick]
+def take_peer(link):
+    """If the transport wrote a new, untorn sample into ``link``'s INBOX (rendering/coupling.py
+    PEER rows), copy it to IN_USE; else keep the one in use (retried next tick)."""
+    i8 = link.i8
+    lock = i8[INBOX, PS.lock]
+    if lock == i8[IN_USE, PS.lock] or lock % 2 == 1:
+        return
+    fence()
+    i8[SCRATCH, :] = i8[INBOX, :]
+    fence()
+    if i8[INBOX, PS.lock] == lock:
+        i8[IN_USE, :] = i8[SCRATCH, :]
 
 
 @njit(cache=True, nogil=True)
-def _coupling(rig, lcs, params, state, pulls):
+def _coupling(rig, lcs, params, state, link, pulls, now):
     """The coupling's force on each device this period into ``pulls`` (n, 3) N, from the
-    master's and the slave's last ticks (rendering/coupling.py); none (its zeros) until both
-    have ticked."""
+    master's and the slave's last ticks (rendering/coupling.py), or, for one side of a remote
+    pair, from its device's last tick and the peer's sample in ``link``; none (its zeros) until
+    they have ticked. Returns the ENVIRONMENT bits for the remote side's device (TELEOP_LINK, TDPA)."""
     m, sl = int(params[CP.master]), int(params[CP.slave])
+    if params[CP.role] != LOCAL:
+        d = m if params[CP.role] == MASTER else sl
+        if lcs[d, LC.tick] == 0:
+            return 0
+        take_peer(link)
+        ls, ring = rig[d].servo.ls, rig[d].ring
+        last = (ring.head[0] - 1) % ring.i8.shape[0]
+        dt = rig[d].servo.control.i8[CT.period_ns] * 1e-9
+        # What the safety kernel let through of the last tick's force, which it only ever scales.
+        asked = math.sqrt(ls[LS.force] ** 2 + ls[LS.force + 1] ** 2 + ls[LS.force + 2] ** 2)
+        sent = math.sqrt(ls[LS.safe_force] ** 2 + ls[LS.safe_force + 1] ** 2 + ls[LS.safe_force + 2] ** 2)
+        held = min(sent / asked, 1.0) if asked > 0.0 else 0.0
+        return remote_couple(params, state, Words(link.f8[IN_USE], link.i8[IN_USE]), now, dt, ls[LS.x : LS.x + 3], ls[LS.xdot : LS.xdot + 3],
+                             ring.i8[last, T.buttons], ls[LS.out + rf.OUT.force : LS.out + rf.OUT.force + 3], held, pulls[d],
+                             link.f8[SCRATCH, :3])  # fmt: skip
     if m < 0 or lcs[m, LC.tick] == 0 or lcs[sl, LC.tick] == 0:
-        return
+        return 0
     lm, ls_ = rig[m].servo.ls, rig[sl].servo.ls
     ring_m = rig[m].ring
     last = (ring_m.head[0] - 1) % ring_m.i8.shape[0]
     couple(params, state, lm[LS.x : LS.x + 3], lm[LS.xdot : LS.xdot + 3], ring_m.i8[last, T.buttons],
            ls_[LS.x : LS.x + 3], ls_[LS.xdot : LS.xdot + 3], ls_[LS.out + rf.OUT.force : LS.out + rf.OUT.force + 3], pulls[m], pulls[sl])  # fmt: skip
+    return 0
 
 
 @njit(cache=True, nogil=True)
-def run_rig(rig, groups, coupling, coupling_state):
+def run_rig(rig, groups, coupling, coupling_state, link):
     """Run ticks of every device of ``rig`` (a tuple of LoopArgs of one type, one per device: one
     driver kind; numba's literal_unroll over them crashed after ~1,600 ticks) on one clock,
     as OpenHaptics' scheduler runs every device in one callback: at each deadline, each device's
@@ -384,8 +402,10 @@ def run_rig(rig, groups, coupling, coupling_state):
     ``coupling`` (rendering/coupling.py PARAMS) may couple two of the devices, master and slave:
     each period their coupling forces, from both devices' last ticks, join each one's remote
     force (``ext``, recorded as ``f_ext``), so a re-simulation gets them from the record;
-    ``coupling_state`` is its STATE. The loop ends once every device is done; returns the
-    first's ticks."""
+    ``coupling_state`` is its STATE. A remote side's coupling (role MASTER or SLAVE) takes the
+    peer's samples from ``link`` (rendering/coupling.py ``peer_link``; unused otherwise) and
+    imposes TELEOP_LINK and TDPA on its device. The loop ends once every device is done;
+    returns the first's ticks."""
     s, n = scratch(), len(rig)
     pulls = np.zeros((n, 3))
     lcs = np.zeros((n, N_LOOP_COUNTERS), dtype=np.int64)
@@ -397,15 +417,15 @@ def run_rig(rig, groups, coupling, coupling_state):
         loop_start(rig[i].servo.control, lcs[i], now)
     while True:
         now = wait_until(lcs[0, LC.deadline], clock.i8[CT.spin_ns], s.ts)
-        _coupling(rig, lcs, coupling, coupling_state, pulls)
+        link_flags = _coupling(rig, lcs, coupling, coupling_state, link, pulls, now)
         for i in range(n):
             args = rig[i]
             if not done[i]:
                 s.coupled[:] = pulls[i]
-                imposed = 0
+                imposed = link_flags
                 for j in range(n):
                     if j != i and groups[j] == groups[i] and spread[j] != 0:
-                        imposed = faults.GROUP
+                        imposed |= faults.GROUP
                 lcs[i, LC.deadline] = lcs[0, LC.deadline]
                 # Each device's tick from its own start: its compute time is its own.
                 done[i] = loop_tick(args, lcs[i], s, now if i == 0 else monotonic_ns(s.ts), imposed)

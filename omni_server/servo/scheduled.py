@@ -1,6 +1,6 @@
 """The loop for a device whose own scheduler keeps the time (OpenHaptics' HD scheduler).
 
-Instead of ``run_loop``'s clock, the device's callback calls ``scheduled_tick`` once per period,
+Instead of ``run_rig``'s clock, the device's callback calls ``scheduled_tick`` once per period,
 a numba ``cfunc`` that needs no GIL. It reaches the loop's arrays through a table of addresses
 (its user data), built here from the ``LoopArgs`` bundle by path name, so it is compiled once and
 cached. The driver knows only two addresses: this function's and its table's (``ScheduledLoop``);
