@@ -102,6 +102,10 @@ def every_sink_enabled(*overrides) -> Config:
     return load_config(None, ["zenoh.enabled=true", "foxglove.enabled=true", "ros2.enabled=true", *overrides])
 
 
+#: A remote teleoperation side, whose server runs the link's sink too.
+REMOTE = ('teleop.role="slave"', 'teleop.peer="master"', 'teleop.connect=["tcp/127.0.0.1:7460"]')
+
+
 def names(config: Config, command: str, record=None) -> list[str]:
     return [name for name, _ in sinks.chosen(config, argparse.Namespace(command=command, record=record))]
 
@@ -114,7 +118,7 @@ def test_the_table_gives_the_config_its_sections_and_each_command_its_rows():
         assert "replay" not in entry.commands or entry.attach == sinks.FEEDER, name  # a replay has no ring
     for command in sinks.COMMANDS:
         serving = [name for name, entry in sinks.SINKS.items() if command in entry.commands]
-        assert names(every_sink_enabled(), command, record="") == serving
+        assert names(every_sink_enabled(*REMOTE), command, record="") == serving
     assert names(load_config(None), "run") == ["zenoh"]
     assert names(load_config(None, ["zenoh.enabled=false"]), "run", record="") == ["recording"]
     # A replay shown nowhere publishes over zenoh, whatever [zenoh] says; shown in Foxglove, only if told to.

@@ -4,6 +4,7 @@ real ``omni-server run`` processes coupled through a zenoh router and the delay 
 (bench/teleop.py Pair), live."""
 
 import math
+import struct
 import threading
 
 import numpy as np
@@ -15,12 +16,14 @@ from omni_server import faults
 from omni_server.bench import teleop as tb
 from omni_server.config import config_from_table
 from omni_server.errors import ConfigError
-from omni_server.rendering.coupling import (CS, IN_USE, INBOX, MASTER, PEER_ENGAGED, PS, SLAVE, coupling_params, coupling_state,
+from omni_server.rendering.coupling import (CS, IN_USE, INBOX, MASTER, PEER_DOWN, PEER_ENGAGED, PS, SLAVE, coupling_params, coupling_state,
                                             peer_link, remote_couple)  # fmt: skip
 from omni_server.rendering.tdpa import N_PORT, PT, port_passivity
 from omni_server.servo.loop import take_peer
 from omni_server.transport import teleop as wire
 from omni_server.words import Words
+
+from .conftest import ROOT
 
 DT = 1e-3
 
@@ -129,6 +132,33 @@ def test_a_quiet_link_ramps_the_coupling_out_and_a_returning_one_ramps_it_back_i
     assert f[-1] == pytest.approx(1.0), "back in once samples came again"
 
 
+def test_a_peer_whose_device_is_down_takes_the_coupling_out_on_this_side_too():
+    params = coupling_params(-1, 0, stiffness=100.0, damping=0.0, role=SLAVE, ramp=0.1, tdpa=False)
+    state, link = coupling_state(), peer_link()
+    for k in range(300):
+        peer(link, k, [0.01, 0.0, 0.0], flags=PEER_ENGAGED | (PEER_DOWN if k >= 150 else 0), received_ns=k * 1_000_000)
+        out, flags = slave_tick(params, state, link, k * 1_000_000, [0.0, 0.0, 0.0])
+        if k == 149:
+            assert out[0] == pytest.approx(1.0) and not flags & faults.TELEOP_LINK
+    assert out[0] == 0.0 and flags & faults.TELEOP_LINK, "a fault on either side stops the coupling on both"
+
+
+VALID = wire.encode(wire.Sample(MASTER, PEER_ENGAGED, 1, 2, 3, 0, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3,
+                                 0.0, 0.0, 0.0, -1, 0))  # fmt: skip
+mutated = st.lists(st.tuples(st.integers(0, len(VALID) - 1), st.integers(0, 255)), max_size=8).map(
+    lambda edits: bytes(b if all(i != k for k, _ in edits) else next(v for k, v in edits if k == i) for i, b in enumerate(VALID)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.binary(min_size=0, max_size=300), mutated))
+def test_any_bytes_on_the_link_are_a_sample_or_a_refusal(data):
+    try:
+        s = wire.decode(data)
+    except ValueError:
+        return
+    assert wire.encode(s) == data
+
+
 def test_the_slave_takes_the_masters_offset_and_a_new_peer_session_restarts_the_ledger():
     params = coupling_params(-1, 0, stiffness=100.0, damping=0.0, role=SLAVE, ramp=0.0, tdpa=True, max_damping=5.0)
     state, link = coupling_state(), peer_link()
@@ -151,6 +181,21 @@ def test_the_wire_round_trips_and_refuses_what_is_not_a_sample():
                         (wire.encode(s._replace(role=3)), "role"), (wire.encode(s._replace(e_in=math.nan)), "finite")):  # fmt: skip
         with pytest.raises(ValueError, match=reason):
             wire.decode(bad)
+
+
+def test_the_wire_format_doc_gives_the_samples_offsets():
+    doc = (ROOT / "docs" / "wire-format.md").read_text()
+    assert f"### `OMTL` teleoperation sample ({wire.MESSAGE.size} bytes)" in doc
+    codes = ["4s", "B", "B", "H", "Q", "q", "q", "q", *["3d"] * 6, "d", "d", "d", "q", "q"]
+    names = ["magic", "version", "role", "flags", "session", "seq", "t_ns", "buttons", "x", "v", "offset", "f_env", "f_coupling", "f_sent",
+             "e_in", "e_out", "e_peer", "peer_seq", "peer_t_ns"]  # fmt: skip
+    assert struct.Struct("<" + "".join(codes)).size == wire.MESSAGE.size
+    offset = 0
+    for code, name in zip(codes, names):
+        row = next(line for line in doc.splitlines() if line.startswith(f"| {offset} |") and name in line)
+        assert row, name
+        offset += struct.calcsize("<" + code)
+    assert offset == wire.MESSAGE.size
 
 
 class _Server:

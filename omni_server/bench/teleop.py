@@ -220,6 +220,7 @@ def figures(master: Side, slave: Side, delay_ms: float, max_force: float) -> dic
         "felt_N": round(float(np.linalg.norm(felt)), 3), "environment_N": round(float(np.linalg.norm(env)), 3),
         "force_ratio": round(float(np.linalg.norm(felt) / max(np.linalg.norm(env), 1e-9)), 3),
         "observer_min_mJ": {"master": round(float(w_m.min()) * 1e3, 4), "slave": round(float(w_s.min()) * 1e3, 4)},
+        "energy_out_mJ": {"master": round(float(master.e_out[-1]) * 1e3, 2), "slave": round(float(slave.e_out[-1]) * 1e3, 2)},
         "hold_oscillation_rms_N": round(osc_rms, 4), "hold_oscillation_hz": round(osc_hz, 1),
         "peak_force_N": round(peak, 3), "force_limit_N": max_force,
         "latency_ms": {"p50": round(float(np.percentile(latency, 50)), 3), "p99": round(float(np.percentile(latency, 99)), 3)} if len(latency) else None,
@@ -228,15 +229,20 @@ def figures(master: Side, slave: Side, delay_ms: float, max_force: float) -> dic
     }  # fmt: skip
 
 
+def client_of(router: str) -> zenoh.Session:
+    """A zenoh session that is a client of ``router`` and nothing else."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([router]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
 class Observer:
     """A client of the router that keeps every sample of both sides (raw; decoded after)."""
 
     def __init__(self, router: str):
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([router]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(conf)
+        self.session = client_of(router)
         self.payloads: dict[str, list[bytes]] = {"master": [], "slave": []}
         self.subs = [self.session.declare_subscriber(f"omni/{name}/teleop", self._keep(name)) for name in self.payloads]
 
@@ -394,16 +400,10 @@ def _toml(table: dict, prefix: str = "") -> str:
 def floor_latency(router: str, seconds: float = 3.0) -> dict:
     """One-way latency (ms) of a plain zenoh publisher to a subscriber through ``router``, a
     sample of the teleoperation message's size every 1 ms, with the link's publisher options."""
-    sessions = []
-    for _ in range(2):
-        c = zenoh.Config()
-        c.insert_json5("mode", '"client"')
-        c.insert_json5("connect/endpoints", json.dumps([router]))
-        c.insert_json5("scouting/multicast/enabled", "false")
-        sessions.append(zenoh.open(c))
+    sessions = [client_of(router), client_of(router)]
     got: list[float] = []
     sub = sessions[1].declare_subscriber("bench/teleop/floor", lambda s: got.append((time.monotonic_ns() - int.from_bytes(s.payload.to_bytes()[:8], "little")) * 1e-6))
-    pub = sessions[0].declare_publisher("bench/teleop/floor", congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True)
+    pub = sessions[0].declare_publisher("bench/teleop/floor", congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
     time.sleep(0.5)
     pad = bytes(MESSAGE.size - 8)
     next_t = time.monotonic()

@@ -13,6 +13,7 @@ the loop through the server's ``link`` (rendering/coupling.py PEER, under its lo
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import struct
@@ -29,7 +30,9 @@ from ..errors import ConfigError
 from ..rendering.coupling import CS, INBOX, IN_USE, MASTER, PEER_DOWN, PEER_ENGAGED, PS, ROLES, SLAVE
 from ..rendering.tdpa import PT
 from ..servo.clock import python_monotonic_ns
-from .session import session_config, zenoh_reason
+from .session import exposed_without_login, session_config, zenoh_reason
+
+log = logging.getLogger("omni_server.transport")
 
 MAGIC, VERSION = b"OMTL", 1
 #: magic, version, role, flags, session, seq, t_ns, buttons, x, v, offset, f_env, f_coupling,
@@ -127,8 +130,13 @@ class TeleopLink:
         self.refusal = ""  # the last refused sample's reason
         self._peer_session, self._last_seq, self._epoch = None, -1, 0
         self._lock = threading.Lock()  # zenoh may call back on several threads
+        conf = link_session_config(server, tc)
+        open_to = exposed_without_login(conf)
+        if open_to:
+            log.warning("the teleoperation link listens on %s with no login: anyone who reaches it can move this side's device "
+                        "(docs/security.md)", ", ".join(open_to))  # fmt: skip
         try:
-            self.session = zenoh.open(link_session_config(server, tc))
+            self.session = zenoh.open(conf)
         except zenoh.ZError as e:
             key = "teleop.listen" if tc.listen else "teleop.connect"
             raise ConfigError("config", key, f"zenoh could not open the teleoperation link: {zenoh_reason(e)}") from None
