@@ -159,6 +159,19 @@ def test_any_bytes_on_the_link_are_a_sample_or_a_refusal(data):
     assert wire.encode(s) == data
 
 
+def test_a_remote_master_in_position_force_feels_the_slaves_environment_force_scaled():
+    params = coupling_params(0, -1, architecture=1, stiffness=100.0, damping=0.0, force_scale=0.5, role=MASTER, ramp=0.0, tdpa=False)
+    state, link = coupling_state(), peer_link()
+    s = wire.Sample(SLAVE, 0, 3, 1, 0, 0, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (0.0, 0.8, 0.0), (0.0,) * 3, (0.0,) * 3, 0.0, 0.0, 0.0, -1, 0)
+    wire.take(link, s, 0, 1)
+    take_peer(link)
+    out = np.zeros(3)
+    remote_couple(params, state, Words(link.f8[IN_USE], link.i8[IN_USE]), 0, DT, np.array([0.0, 0.01, 0.0]), np.zeros(3), 0, np.zeros(3), 1.0,
+                  out, np.zeros(3))  # fmt: skip
+    np.testing.assert_allclose(out, [0.0, 0.4, 0.0], err_msg="b F_env, whatever the stretch")
+    assert state[CS.engaged] == 1.0, "and the master keeps the pair's offset"
+
+
 def test_the_slave_takes_the_masters_offset_and_a_new_peer_session_restarts_the_ledger():
     params = coupling_params(-1, 0, stiffness=100.0, damping=0.0, role=SLAVE, ramp=0.0, tdpa=True, max_damping=5.0)
     state, link = coupling_state(), peer_link()
