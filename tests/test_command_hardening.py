@@ -192,7 +192,7 @@ def test_commands_past_their_size_are_refused_unread_and_the_press_goes_on(attac
     ticks, _, _ = read(path)
     window = phases["window"][0]
     during = ticks[(ticks["t_ns"] >= window["t0"]) & (ticks["t_ns"] <= window["t1"])]  # one clock: CLOCK_MONOTONIC
-    assert len(during) > 50  # the 36 commands took 0.15 s here
+    assert len(during) >= 20  # the 36 commands took 50-150 ticks here: long enough to see a stall
     assert np.all(np.diff(during["tick"]) == 1)
     zeroed = int(np.bitwise_or.reduce(during["flags"])) & faults.ZEROING & ~faults.OVERRUN
     assert not zeroed, faults.describe(zeroed)
