@@ -106,7 +106,7 @@ def peer(link, seq, x, *, flags=PEER_ENGAGED, offset=(0.0, 0.0, 0.0), buttons=0,
 def slave_tick(params, state, link, now_ns, x):
     out = np.zeros(3)
     flags = remote_couple(params, state, Words(link.f8[IN_USE], link.i8[IN_USE]), now_ns, DT, np.array(x), np.zeros(3), 0,
-                          np.zeros(3), 1.0, out, np.zeros(3))  # fmt: skip
+                          np.zeros(3), 1.0, out, np.zeros(6))  # fmt: skip
     return out, flags
 
 
@@ -167,7 +167,7 @@ def test_a_remote_master_in_position_force_feels_the_slaves_environment_force_sc
     take_peer(link)
     out = np.zeros(3)
     remote_couple(params, state, Words(link.f8[IN_USE], link.i8[IN_USE]), 0, DT, np.array([0.0, 0.01, 0.0]), np.zeros(3), 0, np.zeros(3), 1.0,
-                  out, np.zeros(3))  # fmt: skip
+                  out, np.zeros(6))  # fmt: skip
     np.testing.assert_allclose(out, [0.0, 0.4, 0.0], err_msg="b F_env, whatever the stretch")
     assert state[CS.engaged] == 1.0, "and the master keeps the pair's offset"
 

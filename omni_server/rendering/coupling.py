@@ -167,8 +167,8 @@ def remote_couple(params, state, peer, now_ns, dt, x, v, buttons, f_env, held, o
     """This side's coupling force (3,) N into ``out``, with its device's tip x (3,) m, velocity
     v (3,) m/s, buttons and rendered environment force f_env (3,) N, against ``peer`` (PEER, a
     whole copy) at ``now_ns`` (CLOCK_MONOTONIC); ``dt`` s the period; ``held``: the share of its
-    last force the device's safety kernel let through; ``spare`` (3,) takes the other side's
-    force, unused. Ramps, clutch and the channel's passivity as the module says.
+    last force the device's safety kernel let through; ``spare`` (6,) scratch: the peer's
+    velocity as taken (zeros), then the other side's force, unused. Ramps, clutch and the channel's passivity as the module says.
     Returns faults.TELEOP_LINK while the link is quiet or the peer down, | faults.TDPA when the
     channel damper acted."""
     pi, pf = peer.i8, peer.f8
@@ -190,14 +190,14 @@ def remote_couple(params, state, peer, now_ns, dt, x, v, buttons, f_env, held, o
             out[i] = state[CS.force + i] = 0.0
         return flags
     # The damper acts on this side's own velocity only: the peer's, late by the delay, would
-    # push as often as it damps (spare is zeros here, and the peer's velocity is taken as such).
+    # push as often as it damps: it is taken as zero.
     px, pe = pf[PS.x : PS.x + 3], pf[PS.f_env : PS.f_env + 3]
     for i in range(3):
         spare[i] = 0.0
-    pv = spare
+    pv, other = spare[:3], spare[3:6]
     scale = 1.0
     if params[CP.role] == MASTER:
-        couple(params, state, x, v, buttons, px, pv, pe, out, spare)
+        couple(params, state, x, v, buttons, px, pv, pe, out, other)
         if params[CP.force_scale] > 0.0:
             scale = params[CP.position_scale] / params[CP.force_scale]
     else:
@@ -205,7 +205,7 @@ def remote_couple(params, state, peer, now_ns, dt, x, v, buttons, f_env, held, o
             for i in range(3):
                 state[CS.offset + i] = pf[PS.offset + i]
             state[CS.engaged] = 1.0
-        couple(params, state, px, pv, pi[PS.buttons], x, v, f_env, spare, out)
+        couple(params, state, px, pv, pi[PS.buttons], x, v, f_env, other, out)
     for i in range(3):
         out[i] *= gain
     alpha = port_passivity(out, x, v, dt, pf[PS.e_in], scale, params[CP.tdpa] != 0.0 and gain > 0.0, held,

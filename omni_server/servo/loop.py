@@ -376,7 +376,7 @@ def _coupling(rig, lcs, params, state, link, pulls, now):
         held = min(sent / asked, 1.0) if asked > 0.0 else 0.0
         return remote_couple(params, state, Words(link.f8[IN_USE], link.i8[IN_USE]), now, dt, ls[LS.x : LS.x + 3], ls[LS.xdot : LS.xdot + 3],
                              ring.i8[last, T.buttons], ls[LS.out + rf.OUT.force : LS.out + rf.OUT.force + 3], held, pulls[d],
-                             link.f8[SCRATCH, :3])  # fmt: skip
+                             link.f8[SCRATCH, :6])  # fmt: skip
     if m < 0 or lcs[m, LC.tick] == 0 or lcs[sl, LC.tick] == 0:
         return 0
     lm, ls_ = rig[m].servo.ls, rig[sl].servo.ls
