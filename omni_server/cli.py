@@ -147,10 +147,11 @@ def status_line(server, window) -> str:
 
 
 def run_in_foreground(server, duration_s: float | None = None, out: Callable[[str], None] = print,
-                      status_every: float = 0.5, launched: float | None = None) -> dict:  # fmt: skip
+                      status_every: float = 0.5, launched: float | None = None, progress=None) -> dict:  # fmt: skip
     """Run ``server`` until the duration ends, a part fails or a signal arrives (a second one
     forces the exit); print the status line meanwhile; return the summary. ``launched``
-    (time.perf_counter) is when the process started, for the first-tick report."""
+    (time.monotonic) is when the process started, for the first-tick report; ``progress`` the
+    first start's, cleared before the first status line."""
     from .servo.loop import CT
 
     signals = []
@@ -163,11 +164,13 @@ def run_in_foreground(server, duration_s: float | None = None, out: Callable[[st
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        t0 = time.perf_counter() if launched is None else launched
+        t0 = time.monotonic() if launched is None else launched
         server.start(duration_s)
         while server.control.i8[CT.ticks] == 0 and server.running():
             time.sleep(0.001)
-        out(f"first tick {time.perf_counter() - t0:.2f} s after launch")
+        if progress is not None:
+            progress.done()
+        out(f"first tick {time.monotonic() - t0:.2f} s after launch")
         for warning in server.warnings:  # what the start could not have as configured (scheduling, memory)
             print(f"omni-server: warning: {warning}", file=sys.stderr)
         parts = server.parts()
@@ -261,7 +264,7 @@ def _cmd_run(config: Config, args) -> int:
         server = Server(config, config_dir=config_dir)
         chosen = [_Sinks(config, args)]
         chosen[0].attach(server, to=server)
-    summary = run_in_foreground(server, duration_s=args.duration, launched=args.launched)
+    summary = run_in_foreground(server, duration_s=args.duration, launched=args.launched, progress=args.progress)
     for own in chosen:
         summary.update(own.report())
     print("loop stats: " + json.dumps(summary))
@@ -506,6 +509,14 @@ def _cmd_router(config: Config, args) -> int:
     return 0
 
 
+def _cmd_compile(config: Config, args) -> int:
+    from . import first_start
+
+    seconds = first_start.compile_all(args.workers)
+    print(f"compiled the kernels in {seconds['total']:.1f} s; cache {first_start.cache_dir()}")
+    return 0
+
+
 def _cmd_bench(config: Config, args) -> int:
     from . import bench
 
@@ -603,6 +614,11 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--duration", type=SECONDS, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
     ro.set_defaults(handler=_cmd_router)
 
+    co = commands.add_parser("compile", help="compile the kernels into the cache ahead of time, so that the first run starts warm")
+    co.add_argument("--workers", type=_number(int, 1, 64), metavar="N",
+                    help="processes at a time (default: one per CPU, at most one per kind of loop)")  # fmt: skip
+    co.set_defaults(handler=_cmd_compile)
+
     be = commands.add_parser("bench", help="run a benchmark and print its figures as JSON")
     be.add_argument("name", choices=sorted(BENCHMARKS))
     be.add_argument("--scheduling", action="store_true", help="servo: also compare CPU pinning and SCHED_FIFO")
@@ -613,6 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--record", action="store_true", help="soak: record to a temporary file meanwhile")
     be.add_argument("--devices", type=int, choices=range(1, 9), default=1, metavar="N",
                     help="servo: one loop ticking N devices on the rock against one device: compute per tick, missed deadlines (with --load, beside two busy processes too)")  # fmt: skip
+    be.add_argument("--before", metavar="REV", help="startup: also time the package at git revision REV, side by side")
     be.set_defaults(handler=_cmd_bench)
 
     for sub in commands.choices.values():
@@ -634,11 +651,13 @@ def _warnings_as_lines(shown):
     return show
 
 
-def main(argv: list[str] | None = None) -> int:
-    launched = time.perf_counter()
+def main(argv: list[str] | None = None, progress=None, launched: float | None = None) -> int:
+    """``progress``: the first start's (first_start.Progress), cleared once the loop has compiled;
+    ``launched``: time.monotonic at launch, if earlier than now."""
+    launched = time.monotonic() if launched is None else launched
     args = build_parser().parse_args(argv)
     _merge_common(args)
-    args.launched = launched
+    args.launched, args.progress = launched, progress
     # Config warnings come from any config loaded while the command runs: the one given here, or
     # a recording's (replay --resimulate).
     with warnings.catch_warnings():

@@ -20,7 +20,7 @@ import numba
 import numpy as np
 
 from . import kinematics as kin
-from . import outcome
+from . import first_start, outcome
 from .outcome import component
 from .commands import ServerCommands
 from .config import Config
@@ -35,7 +35,7 @@ from .servo import loop as L
 from .servo.edge import Edge, Feeder, Sink, Stats
 from .servo.feed import SceneFeed
 from .servo.params import assemble
-from .servo.scheduled import ScheduledLoop
+from .servo.scheduled import ScheduledLoop, scheduled_tick
 from .servo.scheduling import Placement
 from .servo.shared import FB, FEEDBACK, Geometry, GeometryExchange, MeshArena, Ring, every_object
 from .servo.thread import ServoThread
@@ -159,6 +159,7 @@ class Server(ServerCommands):
         callback instead."""
         self._followers, self._groups = followers, groups
         self._coupling = coupling_params() if coupling is None else coupling.copy()
+        self._coupled = coupling is not None
         if self.remote:  # the channel's damper is held to the device's own bound
             self._coupling[CP.max_damping] = self.control.f8[L.CT.max_damping]
         for server in self.devices():
@@ -179,20 +180,25 @@ class Server(ServerCommands):
     def _rig(self) -> tuple:
         return (self._args(), *(f._args() for f in self._followers))
 
+    def _rig_args(self) -> tuple:
+        """run_rig's arguments; a rig without a coupling compiles without its code."""
+        return self._rig(), self._groups, self._coupling if self._coupled else None, self.coupling_state, self.link
+
     def _run_loop(self) -> int:
         """The loop, on the servo thread: on the device's own clock or the loop's, with the
         devices it leads; the ticks run."""
         if self.driver.owns_clock:
             return self.driver.run_scheduled([(s.driver, ScheduledLoop(s._args())) for s in self.devices()], self._groups)
-        return L.run_rig(self._rig(), self._groups, self._coupling, self.coupling_state, self.link)
+        return L.run_rig(*self._rig_args())
 
     def compile(self) -> float:
         """Compile (or load from cache) the loop for these arguments; returns the seconds it took."""
         t0 = time.perf_counter()
         if self.driver.owns_clock:
-            pass  # its scheduler's callback and the loop's tick are compiled (cfuncs) on import
+            scheduled_tick()
         else:
-            L.run_rig.compile(tuple(numba.typeof(a) for a in (self._rig(), self._groups, self._coupling, self.coupling_state, self.link)))
+            L.run_rig.compile(tuple(numba.typeof(a) for a in self._rig_args()))
+        first_start.mark_warm()
         return time.perf_counter() - t0
 
 

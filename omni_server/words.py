@@ -14,6 +14,16 @@ from collections import namedtuple
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True, inline="always")
+def copy_into(dst, src):
+    """``dst[...] = src`` for arrays of one shape. The kernels copy with this loop because numba's
+    slice assignment carries a formatted shape-mismatch error whose compile costs seconds in
+    every process and adds string code to every kernel that uses one."""
+    for i in range(dst.size):
+        dst.flat[i] = src.flat[i]
 
 
 class Field(NamedTuple):

@@ -20,6 +20,7 @@ BENCHMARKS = {
     "ros2": "omni_server.bench.ros2",
     "servo": "omni_server.bench.servo",
     "soak": "omni_server.bench.soak",
+    "startup": "omni_server.bench.startup",
     "teleop": "omni_server.bench.teleop",
     "view": "omni_server.bench.view",
     "zenoh": "omni_server.bench.zenoh",

@@ -22,7 +22,7 @@ from numba import njit
 
 from .. import kinematics as kin
 from ..device import DeviceInfo
-from ..words import Layout, f8
+from ..words import Layout, copy_into, f8
 from . import scripts
 from .base import KIND_SIM, READ_ERROR, READ_OK, READ_STALE, Driver
 
@@ -118,14 +118,17 @@ def sim_write(state, params, table, tau, dt):
     h = dt / n
     m, rotor = params[P.mass], params[P.rotor]
     q, qd = state[S.q : S.q + 3], state[S.qdot : S.qdot + 3]
-    x, J, total, target = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty(3)
+    x, J, M, total, target, hand = np.empty(3), np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3)
     cap = params[P.tau_max]
     for _ in range(n):
         kin.fk_into(q, arm, x)
         kin.jacobian_into(q, arm, J)
         _target(table, state[S.t], target)
-        xd = J @ qd
-        hand = params[P.hand_k] * (target - x) - params[P.hand_b] * xd
+        # Written out, as the loop's own kernels are: numpy's array expressions and matrix
+        # products would cost this kernel seconds more to compile.
+        for i in range(3):
+            xd = J[i, 0] * qd[0] + J[i, 1] * qd[1] + J[i, 2] * qd[2]
+            hand[i] = params[P.hand_k] * (target[i] - x[i]) - params[P.hand_b] * xd
         for i in range(3):
             total[i] = min(cap, max(-cap, tau[i])) + (J[0, i] * hand[0] + J[1, i] * hand[1] + J[2, i] * hand[2])
             total[i] -= params[P.viscous] * qd[i] + params[P.coulomb] * math.tanh(qd[i] / COULOMB_WIDTH)
@@ -135,16 +138,17 @@ def sim_write(state, params, table, tau, dt):
         elbow = _limit_torque(q[2] - q[1], arm[kin.AP.elbow_min], arm[kin.AP.elbow_max], qd[2] - qd[1], lk, lb)
         total[2] += elbow
         total[1] -= elbow  # the relative elbow stop pushes both links
-        M = m * (J.T @ J)
-        for i in range(3):
+        for i in range(3):  # M = m J^T J, and the rotors' inertia on the diagonal
+            for j in range(3):
+                M[i, j] = m * (J[0, i] * J[0, j] + J[1, i] * J[1, j] + J[2, i] * J[2, j])
             M[i, i] += rotor
         qdd = kin.solve3(M, total)
         for i in range(3):
             qd[i] += h * qdd[i]
             q[i] += h * qd[i]
         state[S.t] += h
-    state[S.target : S.target + 3] = target
-    state[S.hand : S.hand + 3] = hand
+    copy_into(state[S.target : S.target + 3], target)
+    copy_into(state[S.hand : S.hand + 3], hand)
 
 
 class SimDriver(Driver):

@@ -17,6 +17,7 @@ import numpy as np
 from numba import njit
 
 from ..servo.record import LE_DTYPE, REQUIRED, TICK, TICK_DTYPE, as_record, prefixed
+from ..words import copy_into
 
 SCHEMA_NAME = "omni_server/msg/Tick"
 SCHEMA_ENCODING = "ros2msg"
@@ -113,7 +114,7 @@ def _scan(buf, channel, size, out):
         body = i + 9
         if buf[i] == 0x05 and length == MESSAGE_HEAD + 4 + size and (buf[body] | (np.int64(buf[body + 1]) << 8)) == channel:
             start = body + MESSAGE_HEAD + 4
-            out[n * size : (n + 1) * size] = buf[start : start + size]
+            copy_into(out[n * size : (n + 1) * size], buf[start : start + size])
             n += 1
         i = body + length
     return n

@@ -31,6 +31,19 @@ MAX_ITERATIONS = 8
 PLANE_SLACK = 1e-13
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _keep(a, idx, size):
+    """``a[:size] = a[idx[:size]]`` for ``size`` <= 3 distinct indices, each read before any write
+    (an index may name a slot that is also filled)."""
+    last = size - 1
+    v0, v1, v2 = a[idx[0]], a[idx[min(1, last)]], a[idx[min(2, last)]]
+    a[0] = v0
+    if size > 1:
+        a[1] = v1
+    if size > 2:
+        a[2] = v2
+
+
 @njit(cache=True, nogil=True)
 def _subgoal(goal, nx, ny, nz, d, tri, nact, fallback):
     """Project the goal on the smallest subset of active planes that includes the newest one and
@@ -55,9 +68,9 @@ def _subgoal(goal, nx, ny, nz, d, tri, nact, fallback):
             if not free:
                 continue
             # Keep only the chosen planes, in slots 0..size-1.
-            keep_nx, keep_ny, keep_nz = nx[idx[:size]].copy(), ny[idx[:size]].copy(), nz[idx[:size]].copy()
-            keep_d, keep_tri = d[idx[:size]].copy(), tri[idx[:size]].copy()
-            nx[:size], ny[:size], nz[:size], d[:size], tri[:size] = keep_nx, keep_ny, keep_nz, keep_d, keep_tri
+            for a in (nx, ny, nz, d):
+                _keep(a, idx, size)
+            _keep(tri, idx, size)
             return x, size
     return fallback, nact
 

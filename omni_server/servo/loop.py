@@ -31,7 +31,7 @@ from numba import njit
 
 from .. import faults
 from .. import kinematics as kin
-from ..words import Layout, Words, f8, i8
+from ..words import Layout, Words, copy_into, f8, i8
 from ..drivers.base import READ_OK, DriverIO
 from ..drivers.dispatch import driver_read, driver_write
 from ..rendering import force as rf
@@ -178,12 +178,12 @@ def servo_tick(servo, scene, tick, env, ext, rec, row):
     finite = math.isfinite(q[0]) and math.isfinite(q[1]) and math.isfinite(q[2])
     if status != READ_OK or not finite:
         flags |= faults.DRIVER_ERROR
-        q[:] = q_last  # keep rendering from the last good reading; the force is zero anyway
+        copy_into(q, q_last)  # keep rendering from the last good reading; the force is zero anyway
     elif ls[LS.good_q] != 0.0:
         for i in range(3):
             qdot[i] += c_f8[CT.vel_alpha] * ((q[i] - q_last[i]) / dt - qdot[i])
     if status == READ_OK and finite:
-        q_last[:] = q
+        copy_into(q_last, q)
         ls[LS.good_q] = 1.0
 
     # 2. kinematics, then into the scene's frame: the tip, proxy, force and record are the scene's
@@ -195,7 +195,7 @@ def servo_tick(servo, scene, tick, env, ext, rec, row):
     manip = abs(J[0, 0] * (J[1, 1] * J[2, 2] - J[1, 2] * J[2, 1]) - J[0, 1] * (J[1, 0] * J[2, 2] - J[1, 2] * J[2, 0])
                 + J[0, 2] * (J[1, 0] * J[2, 1] - J[1, 1] * J[2, 0]))  # fmt: skip
     if tick == 0:
-        rstate[rf.ST.proxy : rf.ST.proxy + 3] = x
+        copy_into(rstate[rf.ST.proxy : rf.ST.proxy + 3], x)
 
     # 3. rendering on the scene mesh
     new_scene = meta.i8[GM.version] != ls[LS.version]
@@ -349,10 +349,10 @@ def take_peer(link):
     if lock == i8[IN_USE, PS.lock] or lock % 2 == 1:
         return
     fence()
-    i8[SCRATCH, :] = i8[INBOX, :]
+    copy_into(i8[SCRATCH, :], i8[INBOX, :])
     fence()
     if i8[INBOX, PS.lock] == lock:
-        i8[IN_USE, :] = i8[SCRATCH, :]
+        copy_into(i8[IN_USE, :], i8[SCRATCH, :])
 
 
 @njit(cache=True, nogil=True)
@@ -399,7 +399,7 @@ def run_rig(rig, groups, coupling, coupling_state, link):
     (faults.GROUP_SPREAD) sets faults.GROUP, which zeroes the force too, on the others of its
     group: in the same tick on those after it in ``rig``, in the next on those before.
 
-    ``coupling`` (rendering/coupling.py PARAMS) may couple two of the devices, master and slave:
+    ``coupling`` (rendering/coupling.py PARAMS, or None) may couple two of the devices, master and slave:
     each period their coupling forces, from both devices' last ticks, join each one's remote
     force (``ext``, recorded as ``f_ext``), so a re-simulation gets them from the record;
     ``coupling_state`` is its STATE. A remote side's coupling (role MASTER or SLAVE) takes the
@@ -417,11 +417,13 @@ def run_rig(rig, groups, coupling, coupling_state, link):
         loop_start(rig[i].servo.control, lcs[i], now)
     while True:
         now = wait_until(lcs[0, LC.deadline], clock.i8[CT.spin_ns], s.ts)
-        link_flags = _coupling(rig, lcs, coupling, coupling_state, link, pulls, now)
+        link_flags = np.int64(0)  # not a literal 0: loop_tick compiles for one type
+        if coupling is not None:  # pruned when compiled for a rig without one: none of its code
+            link_flags = _coupling(rig, lcs, coupling, coupling_state, link, pulls, now)
         for i in range(n):
             args = rig[i]
             if not done[i]:
-                s.coupled[:] = pulls[i]
+                copy_into(s.coupled, pulls[i])
                 imposed = link_flags
                 for j in range(n):
                     if j != i and groups[j] == groups[i] and spread[j] != 0:

@@ -9,6 +9,7 @@ it never imports the servo.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import namedtuple
 
@@ -96,8 +97,7 @@ def _slots(t, meta_f8, meta_i8, near, materials, effects):
 TICK_DONE, TICK_SPREAD = 1, 2
 
 
-@cfunc(types.uint32(types.voidptr, types.int64, types.int64), nogil=True, cache=True)
-def scheduled_tick(user, stop, imposed):
+def _tick(user, stop, imposed):
     """One tick of the loop whose table is ``user``; ``stop`` != 0 asks it to ramp the force out
     and stop (the device failed); ``imposed``: ENVIRONMENT bits from outside the device
     (faults.GROUP: another device of its group faulted). Returns TICK_DONE | TICK_SPREAD bits."""
@@ -131,6 +131,13 @@ def scheduled_tick(user, stop, imposed):
     return (TICK_DONE if done else 0) | (TICK_SPREAD if spread != 0 else 0)
 
 
+@functools.cache
+def scheduled_tick():
+    """The tick as a cfunc, built on first use: only a device with its own scheduler pays for
+    its compile (a whole second copy of the loop), and only once per cache."""
+    return cfunc(types.uint32(types.voidptr, types.int64, types.int64), nogil=True, cache=True)(_tick)
+
+
 class ScheduledLoop:
     """A loop ready for a device's scheduler: ``address`` of ``scheduled_tick`` and ``user``, the
     address of its table. Keep it alive while the scheduler may call."""
@@ -150,7 +157,7 @@ class ScheduledLoop:
             self.table[e] = a.ctypes.data
             self.table[e + 1 : e + 1 + a.ndim] = a.shape
         self._arrays = arrays  # what the table points at
-        self.address, self.user = scheduled_tick.address, self.table.ctypes.data
+        self.address, self.user = scheduled_tick().address, self.table.ctypes.data
         self.rate_hz = 1e9 / self.control.i8[L.CT.period_ns]
 
     def running(self) -> bool:

@@ -23,7 +23,7 @@ from numba.extending import intrinsic
 
 from ..rendering.bvh import N_TREE, Mesh, nodes_for
 from ..rendering.layout import N_COVER, N_EFFECT, N_MATERIAL
-from ..words import Layout, Words, f8, i8
+from ..words import Layout, Words, copy_into, f8, i8
 from .record import TICK_DTYPE, WORDS
 
 
@@ -207,8 +207,10 @@ def take_geometry(src, dst, active):
     fence()
     d = 1 - active
     nn, no, ne = src.meta.i8[0, GM.n_near], src.meta.i8[0, GM.n_objects], src.meta.i8[0, GM.n_effects]
-    dst.near[d, :nn], dst.materials[d, :no], dst.effects[d, :ne] = src.near[0, :nn], src.materials[0, :no], src.effects[0, :ne]
-    dst.meta.i8[d, :] = src.meta.i8[0, :]
+    copy_into(dst.near[d, :nn], src.near[0, :nn])
+    copy_into(dst.materials[d, :no], src.materials[0, :no])
+    copy_into(dst.effects[d, :ne], src.effects[0, :ne])
+    copy_into(dst.meta.i8[d, :], src.meta.i8[0, :])
     fence()
     if src.meta.i8[0, GM.seq] != seq:
         return active  # torn by a concurrent write: keep the old slot, retry next tick
@@ -280,6 +282,6 @@ def feedback_snapshot(feedback, out) -> bool:
     if seq % 2 == 1:
         return False
     fence()
-    out.i8[:] = feedback.i8
+    copy_into(out.i8, feedback.i8)
     fence()
     return feedback.i8[FB.seq] == seq

@@ -18,6 +18,7 @@ import numpy as np
 from numba import njit
 
 from ..servo.record import TICK, TICK_DTYPE, T
+from ..words import copy_into
 
 HEADER = b"\x00\x01\x00\x00"  # CDR, little-endian
 
@@ -61,11 +62,11 @@ def fill(template, plan, records, wall_ns):
     rec = records.view(np.uint8).reshape((n, records.itemsize))  # here: a view made in Python costs 1.4 us
     out = np.empty((n, template.shape[0]), dtype=np.uint8)
     for i in range(n):
-        out[i, :] = template
+        copy_into(out[i, :], template)
         for r in range(plan.shape[0]):
             kind, at, src, words = plan[r, 0], plan[r, 1], plan[r, 2], plan[r, 3]
             if kind == COPY:
-                out[i, at : at + 8 * words] = rec[i, 8 * src : 8 * (src + words)]
+                copy_into(out[i, at : at + 8 * words], rec[i, 8 * src : 8 * (src + words)])
             elif kind == STAMP:
                 sec = wall_ns[i] // 1_000_000_000
                 _put_u32(out, i, at, sec & 0xFFFFFFFF)
@@ -75,8 +76,8 @@ def fill(template, plan, records, wall_ns):
                 for w in range(4):
                     finite = finite and _finite(_word(rec, i, src + w))
                 if finite:  # else the constant bytes: the identity
-                    out[i, at : at + 24] = rec[i, 8 * (src + 1) : 8 * (src + 4)]
-                    out[i, at + 24 : at + 32] = rec[i, 8 * src : 8 * (src + 1)]
+                    copy_into(out[i, at : at + 24], rec[i, 8 * (src + 1) : 8 * (src + 4)])
+                    copy_into(out[i, at + 24 : at + 32], rec[i, 8 * src : 8 * (src + 1)])
             elif kind == BUTTONS:
                 buttons = _word(rec, i, src)
                 _put_u32(out, i, at, buttons & np.uint64(1))

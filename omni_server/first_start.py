@@ -1,0 +1,162 @@
+"""The first start: numba compiles the kernels into the cache once per version of the package
+(``omni_server/__init__.py`` keys the cache directory on the package's source), and every later
+start loads them in about a second.
+
+What the user sees meanwhile: ``announce`` prints one line before the heavy imports (numba alone
+takes a second to import), and on a terminal ``Progress`` rewrites a second line with the
+kernel being compiled and the time so far; off a terminal nothing more. A cache is marked warm
+(``STAMP``) once a loop has been compiled into it, so the line is printed only while it is not;
+should a warm cache still lack a kernel (a kind of run not made before), the line comes at its
+first compile instead.
+
+``compile_all`` fills the cache ahead of time (``omni-server compile``): the loops of the usual
+kinds of run, each in a process of its own, in parallel, all filling the one cache (a kernel one
+process has saved, the others load).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+#: In the cache directory once a loop has been compiled into it.
+STAMP = "warm"
+#: The commands that compile a servo loop (the others compile a few small kernels at most), and
+#: where each says so: beside its status lines, or on stderr where stdout is data (JSON).
+COMPILING = {"run": "stdout", "compile": "stdout", "bench": "stderr"}
+
+
+def cache_dir() -> Path:
+    return Path(os.environ["NUMBA_CACHE_DIR"])
+
+
+def warm() -> bool:
+    return (cache_dir() / STAMP).exists()
+
+
+def mark_warm() -> None:
+    try:
+        (cache_dir() / STAMP).touch()
+    except OSError:
+        pass  # a read-only cache: numba compiles in memory, and the line comes each start
+
+
+def announcement() -> str:
+    return f"compiling the kernels: first start only, 20-60 s; cache {cache_dir()}"
+
+
+def command_of(argv: list[str]) -> str | None:
+    """The subcommand of ``argv``: its first word that is neither an option nor an option's value."""
+    takes_value = {"--config", "--set"}
+    skip = False
+    for word in argv:
+        if skip:
+            skip = False
+        elif word in takes_value:
+            skip = True
+        elif not word.startswith("-"):
+            return word
+    return None
+
+
+class Progress:
+    """Listens to numba's compile events. Off a terminal it only prints the announcement, at the
+    first compile, if ``announced`` is False; on one it also keeps a line showing the kernel
+    being compiled and the seconds since ``started`` (time.monotonic), and clears it when asked
+    (``done``)."""
+
+    def __init__(self, out=sys.stdout, announced: bool = False, started: float | None = None):
+        from numba.core import event
+
+        self.out, self.announced, self.tty = out, announced, out.isatty()
+        self.started = time.monotonic() if started is None else started
+        self.shown = False
+        progress = self
+
+        class Listener(event.Listener):
+            def on_start(self, ev):
+                func = ev.data["dispatcher"].py_func
+                if func.__module__.startswith("omni_server"):  # not numba's own overloads
+                    progress.compiling(func.__qualname__)
+
+            def on_end(self, ev):
+                pass
+
+        self._event, self._listener = event, Listener()
+        event.register("numba:compile", self._listener)
+
+    def compiling(self, name: str) -> None:
+        if not self.announced:
+            self.announced = True
+            print(announcement(), file=self.out, flush=True)
+        if self.tty:
+            self.out.write(f"\r\033[K  compiling {name[:60]} ({time.monotonic() - self.started:.1f} s)")
+            self.out.flush()
+            self.shown = True
+
+    def done(self) -> None:
+        if self._listener is None:
+            return
+        self._event.unregister("numba:compile", self._listener)
+        self._listener = None
+        if self.shown:
+            self.out.write("\r\033[K")
+            self.out.flush()
+
+
+def _one_device() -> None:
+    """``run``'s default, for a tenth of a second and recorded: its loop and every kernel its
+    threads and recorder compile."""
+    import contextlib
+    import tempfile
+
+    from .cli import main
+
+    with tempfile.TemporaryDirectory() as tmp, open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+        main(["run", "--duration", "0.1", "--set", "zenoh.enabled=false", "--record", str(Path(tmp) / "compile.mcap")])
+
+
+def _remote_side() -> None:
+    from .config import config_from_table
+    from .server import Server
+
+    Server(config_from_table({"teleop": {"role": "master", "peer": "slave", "connect": ["tcp/127.0.0.1:7447"]}}, "compile")).compile()
+
+
+def _coupled_pair() -> None:
+    from .config import config_from_table
+    from .rig import Rig
+
+    config = config_from_table({"devices": {"master": {}, "slave": {}}, "teleop": {"master": "master", "slave": "slave"}}, "compile")
+    Rig(config).leader.compile()
+
+
+#: What ``compile_all`` compiles, each in a process of its own: the loop of one device (``run``'s
+#: default), of one side of a remote teleoperation pair, and of two coupled devices.
+JOBS = {"one device": _one_device, "remote side": _remote_side, "coupled pair": _coupled_pair}
+
+
+def _job(name: str) -> tuple[str, float]:
+    t0 = time.perf_counter()
+    JOBS[name]()
+    return name, time.perf_counter() - t0
+
+
+def compile_all(workers: int | None = None, out=sys.stdout) -> dict[str, float]:
+    """Compile every job's kernels into the cache, ``workers`` processes at a time (default: one
+    per CPU); returns each job's seconds and the total's (``total``)."""
+    t0 = time.perf_counter()
+    workers = workers or min(len(JOBS), os.cpu_count() or 1)
+    seconds = {}
+    # spawn: a fresh interpreter per worker, not a fork of this one's threads and numba state
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        for name, s in pool.map(_job, JOBS):
+            seconds[name] = s
+            print(f"  {name}: {s:.1f} s", file=out, flush=True)
+    mark_warm()
+    seconds["total"] = time.perf_counter() - t0
+    return seconds
