@@ -9,6 +9,14 @@ kernel being compiled and the time so far; off a terminal nothing more. A cache 
 should a warm cache still lack a kernel (a kind of run not made before), the line comes at its
 first compile instead.
 
+A cold ``run`` shares the compile with a helper process (``start_helper``). The loop is one
+deep kernel whose callees numba compiles one by one as it types it, and it would load any of
+them another process had saved meanwhile; so the helper compiles the loop's callees, from the
+last the loop reaches back towards the first, while the loop's own compile works forward, and
+they meet in the middle. Their signatures come from ``LEAVES``, recorded from a cold compile
+(``python -m omni_server.first_start --record``; ``tests/test_first_start.py`` says when it is
+stale). A stale or unreadable list costs only the time it would have saved.
+
 ``compile_all`` fills the cache ahead of time (``omni-server compile``): the loops of the usual
 kinds of run, each in a process of its own, in parallel, all filling the one cache (a kernel one
 process has saved, the others load).
@@ -16,8 +24,12 @@ process has saved, the others load).
 
 from __future__ import annotations
 
+import importlib
 import os
+import pickle
+import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -25,6 +37,11 @@ from pathlib import Path
 
 #: In the cache directory once a loop has been compiled into it.
 STAMP = "warm"
+#: The loop's callees in the order a cold compile of one device's loop reaches them: (module,
+#: qualified name, numba argument types), pickled.
+LEAVES = Path(__file__).with_name("leaves.pickle")
+#: The loop itself, which the helper leaves to the process that runs it.
+LOOP = ("run_rig", "loop_tick")
 #: The commands that compile a servo loop (the others compile a few small kernels at most), and
 #: where each says so: beside its status lines, or on stderr where stdout is data (JSON).
 COMPILING = {"run": "stdout", "compile": "stdout", "bench": "stderr"}
@@ -67,12 +84,12 @@ class Progress:
     """Listens to numba's compile events. Off a terminal it only prints the announcement, at the
     first compile, if ``announced`` is False; on one it also keeps a line showing the kernel
     being compiled and the seconds since ``started`` (time.monotonic), and clears it when asked
-    (``done``)."""
+    (``done``: the loop has compiled), when it also stops the ``helper`` process, if any."""
 
-    def __init__(self, out=sys.stdout, announced: bool = False, started: float | None = None):
+    def __init__(self, out=sys.stdout, announced: bool = False, started: float | None = None, helper=None):
         from numba.core import event
 
-        self.out, self.announced, self.tty = out, announced, out.isatty()
+        self.out, self.announced, self.tty, self.helper = out, announced, out.isatty(), helper
         self.started = time.monotonic() if started is None else started
         self.shown = False
         progress = self
@@ -99,6 +116,10 @@ class Progress:
             self.shown = True
 
     def done(self) -> None:
+        if self.helper is not None:
+            self.helper.kill()  # what it has not compiled by now, the loop did not need from it
+            self.helper.wait()
+            self.helper = None
         if self._listener is None:
             return
         self._event.unregister("numba:compile", self._listener)
@@ -160,3 +181,99 @@ def compile_all(workers: int | None = None, out=sys.stdout) -> dict[str, float]:
     mark_warm()
     seconds["total"] = time.perf_counter() - t0
     return seconds
+
+
+def _compiles_of(fn) -> list[tuple]:
+    """(module, qualname, argument types) of each of the package's kernels numba compiles while
+    ``fn()`` runs, in order."""
+    from numba.core import event
+
+    seen = []
+
+    class Listener(event.Listener):
+        def on_start(self, ev):
+            func = ev.data["dispatcher"].py_func
+            if func.__module__.startswith("omni_server"):
+                seen.append((func.__module__, func.__qualname__, ev.data["args"]))
+
+        def on_end(self, ev):
+            pass
+
+    listener = Listener()
+    event.register("numba:compile", listener)
+    try:
+        fn()
+    finally:
+        event.unregister("numba:compile", listener)
+    return seen
+
+
+def record_leaves(into: Path = LEAVES) -> int:
+    """Write ``LEAVES`` from a compile of one device's loop in a fresh process with an empty cache
+    of its own; returns how many callees it holds."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        subprocess.run([sys.executable, "-m", "omni_server.first_start", "--record-into", str(into)], env=env, check=True)
+    return len(load_leaves(into))
+
+
+def _record_into(path: Path) -> None:
+    from .config import load_config
+    from .server import Server
+
+    server = Server(load_config())
+    compiled = _compiles_of(server.compile)
+    leaves = [c for c in compiled if c[1] not in LOOP]
+    path.write_bytes(pickle.dumps(leaves, protocol=4))
+
+
+def load_leaves(path: Path = LEAVES) -> list[tuple]:
+    try:
+        return pickle.loads(path.read_bytes())
+    except Exception:  # a list from another numba, or none: no helper, only slower
+        return []
+
+
+def compile_leaves(leaves: list[tuple] | None = None) -> int:
+    """Compile ``leaves`` (default ``LEAVES``) into the cache, the last first; returns how many
+    compiled. One that no longer compiles as listed (a stale list) is skipped."""
+    done = 0
+    for module, name, args in reversed(load_leaves() if leaves is None else leaves):
+        try:
+            getattr(importlib.import_module(module), name).compile(args)
+            done += 1
+        except Exception:
+            pass
+    return done
+
+
+def start_helper() -> subprocess.Popen | None:
+    """On a machine with a CPU to spare, a process compiling ``LEAVES`` into this cache."""
+    if (os.cpu_count() or 1) < 2 or not LEAVES.exists():
+        return None
+    return subprocess.Popen([sys.executable, "-m", "omni_server.first_start", "--leaves"], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+
+
+def stale_leaves(leaves: list[tuple] | None = None) -> list[str]:
+    """The kernels whose cached signatures ``LEAVES`` does not list, or that it lists but that
+    have none cached: after a cold run into this cache, the list's errors."""
+    leaves = load_leaves() if leaves is None else leaves
+    listed: dict[tuple, set] = {}
+    for module, name, args in leaves:
+        listed.setdefault((module, name), set()).add(tuple(args))
+    stale = []
+    for (module, name), sigs in listed.items():
+        cached = {tuple(key[0]) for key in getattr(importlib.import_module(module), name)._cache._cache_file._load_index()}
+        if not cached or not cached <= sigs:
+            stale.append(f"{module}.{name}")
+    return stale
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["--leaves"]:
+        compile_leaves()
+    elif sys.argv[1:2] == ["--record-into"]:
+        _record_into(Path(sys.argv[2]))
+    elif sys.argv[1:] == ["--record"]:
+        print(f"{record_leaves()} callees into {LEAVES}")

@@ -13,12 +13,14 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     argv = sys.argv[1:] if argv is None else argv
     progress = None
-    if (stream := first_start.COMPILING.get(first_start.command_of(argv))) is not None:
+    command = first_start.command_of(argv)
+    if (stream := first_start.COMPILING.get(command)) is not None:
         out = getattr(sys, stream)
         cold = not first_start.warm()
         if cold:
             print(first_start.announcement(), file=out, flush=True)
-        progress = first_start.Progress(out, announced=cold, started=started)
+        helper = first_start.start_helper() if cold and command == "run" else None
+        progress = first_start.Progress(out, announced=cold, started=started, helper=helper)
     try:
         from .cli import main as cli_main
 

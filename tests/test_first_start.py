@@ -6,6 +6,7 @@ import os
 import pty
 import select
 import subprocess
+import sys
 import time
 
 from omni_server import first_start
@@ -13,6 +14,14 @@ from omni_server import first_start
 from .conftest import cli_command, run_cli
 
 RUN = ("run", "--duration", "0.5", "--set", "zenoh.enabled=false")
+#: Against a cache a cold run filled: the stale kernels of first_start.LEAVES, then of the list
+#: with solve_proxy's signature cut short.
+STALE = """
+from omni_server import first_start
+leaves = first_start.load_leaves()
+print(first_start.stale_leaves(leaves))
+print(first_start.stale_leaves([(m, n, a[1:] if n == "solve_proxy" else a) for m, n, a in leaves]))
+"""
 
 
 def cold_env(cache):
@@ -38,6 +47,13 @@ def test_a_cold_start_says_so_within_a_second_then_runs_and_the_warm_one_does_no
     assert texts[0].startswith("first tick") and any(t.startswith("rate ") for t in texts) and texts[-1].startswith("loop stats: ")
     assert not any("\r" in t or "\033" in t for t in texts), "off a terminal, no progress line"
     assert any(p.name == first_start.STAMP for p in tmp_path.glob("*/*")), "the cache is marked warm"
+
+    # The helper compiled the loop's callees as first_start.LEAVES lists them: had the list gone
+    # stale, the loop would have compiled others, and the cache would hold them.
+    check = subprocess.run([sys.executable, "-c", STALE], env=cold_env(tmp_path), capture_output=True, text=True)
+    as_listed, one_wrong = check.stdout.splitlines()
+    assert as_listed == "[]", f"{as_listed} are stale: python -m omni_server.first_start --record ({check.stderr})"
+    assert one_wrong == "['omni_server.rendering.proxy.solve_proxy']", "a wrong signature is told apart"
 
     lines, code, _ = timed_lines(cli_command(*RUN), cold_env(tmp_path))
     assert code == 0 and lines[0][1].startswith("first tick"), lines[:2]
