@@ -129,60 +129,6 @@ class Progress:
             self.out.flush()
 
 
-def _one_device() -> None:
-    """``run``'s default, for a tenth of a second and recorded: its loop and every kernel its
-    threads and recorder compile."""
-    import contextlib
-    import tempfile
-
-    from .cli import main
-
-    with tempfile.TemporaryDirectory() as tmp, open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
-        main(["run", "--duration", "0.1", "--set", "zenoh.enabled=false", "--record", str(Path(tmp) / "compile.mcap")])
-
-
-def _remote_side() -> None:
-    from .config import config_from_table
-    from .server import Server
-
-    Server(config_from_table({"teleop": {"role": "master", "peer": "slave", "connect": ["tcp/127.0.0.1:7447"]}}, "compile")).compile()
-
-
-def _coupled_pair() -> None:
-    from .config import config_from_table
-    from .rig import Rig
-
-    config = config_from_table({"devices": {"master": {}, "slave": {}}, "teleop": {"master": "master", "slave": "slave"}}, "compile")
-    Rig(config).leader.compile()
-
-
-#: What ``compile_all`` compiles, each in a process of its own: the loop of one device (``run``'s
-#: default), of one side of a remote teleoperation pair, and of two coupled devices.
-JOBS = {"one device": _one_device, "remote side": _remote_side, "coupled pair": _coupled_pair}
-
-
-def _job(name: str) -> tuple[str, float]:
-    t0 = time.perf_counter()
-    JOBS[name]()
-    return name, time.perf_counter() - t0
-
-
-def compile_all(workers: int | None = None, out=sys.stdout) -> dict[str, float]:
-    """Compile every job's kernels into the cache, ``workers`` processes at a time (default: one
-    per CPU); returns each job's seconds and the total's (``total``)."""
-    t0 = time.perf_counter()
-    workers = workers or min(len(JOBS), os.cpu_count() or 1)
-    seconds = {}
-    # spawn: a fresh interpreter per worker, not a fork of this one's threads and numba state
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-        for name, s in pool.map(_job, JOBS):
-            seconds[name] = s
-            print(f"  {name}: {s:.1f} s", file=out, flush=True)
-    mark_warm()
-    seconds["total"] = time.perf_counter() - t0
-    return seconds
-
-
 def _compiles_of(fn) -> list[tuple]:
     """(module, qualname, argument types) of each of the package's kernels numba compiles while
     ``fn()`` runs, in order."""
@@ -268,6 +214,61 @@ def stale_leaves(leaves: list[tuple] | None = None) -> list[str]:
         if not cached or not cached <= sigs:
             stale.append(f"{module}.{name}")
     return stale
+
+
+def _one_device() -> None:
+    """``run``'s default, for a tenth of a second and recorded: its loop and every kernel its
+    threads and recorder compile."""
+    import contextlib
+    import tempfile
+
+    from .cli import main
+
+    with tempfile.TemporaryDirectory() as tmp, open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+        main(["run", "--duration", "0.1", "--set", "zenoh.enabled=false", "--record", str(Path(tmp) / "compile.mcap")])
+
+
+def _remote_side() -> None:
+    from .config import config_from_table
+    from .server import Server
+
+    Server(config_from_table({"teleop": {"role": "master", "peer": "slave", "connect": ["tcp/127.0.0.1:7447"]}}, "compile")).compile()
+
+
+def _coupled_pair() -> None:
+    from .config import config_from_table
+    from .rig import Rig
+
+    config = config_from_table({"devices": {"master": {}, "slave": {}}, "teleop": {"master": "master", "slave": "slave"}}, "compile")
+    Rig(config).leader.compile()
+
+
+#: What ``compile_all`` compiles, each in a process of its own, in this order: the loop's callees
+#: from the last back (as the helper does), beside the loop of one device (``run``'s default);
+#: then the loops of one side of a remote teleoperation pair and of two coupled devices.
+JOBS = {"callees": compile_leaves, "one device": _one_device, "remote side": _remote_side, "coupled pair": _coupled_pair}
+
+
+def _job(name: str) -> tuple[str, float]:
+    t0 = time.perf_counter()
+    JOBS[name]()
+    return name, time.perf_counter() - t0
+
+
+def compile_all(workers: int | None = None, out=sys.stdout) -> dict[str, float]:
+    """Compile every job's kernels into the cache, ``workers`` processes at a time (default: one
+    per CPU); returns each job's seconds and the total's (``total``)."""
+    t0 = time.perf_counter()
+    workers = workers or min(len(JOBS), os.cpu_count() or 1)
+    seconds = {}
+    # spawn: a fresh interpreter per worker, not a fork of this one's threads and numba state
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        for name, s in pool.map(_job, JOBS):
+            seconds[name] = s
+            print(f"  {name}: {s:.1f} s", file=out, flush=True)
+    mark_warm()
+    seconds["total"] = time.perf_counter() - t0
+    return seconds
 
 
 if __name__ == "__main__":
