@@ -180,11 +180,14 @@ def load_leaves(path: Path = LEAVES) -> list[tuple]:
         return []
 
 
-def compile_leaves(leaves: list[tuple] | None = None) -> int:
+def compile_leaves(leaves: list[tuple] | None = None, parent: int | None = None) -> int:
     """Compile ``leaves`` (default ``LEAVES``) into the cache, the last first; returns how many
-    compiled. One that no longer compiles as listed (a stale list) is skipped."""
+    compiled. One that no longer compiles as listed (a stale list) is skipped. With ``parent``
+    (a pid), it stops once that process has gone: a helper outlives no run."""
     done = 0
     for module, name, args in reversed(load_leaves() if leaves is None else leaves):
+        if parent is not None and os.getppid() != parent:
+            break
         try:
             getattr(importlib.import_module(module), name).compile(args)
             done += 1
@@ -197,8 +200,8 @@ def start_helper() -> subprocess.Popen | None:
     """On a machine with a CPU to spare, a process compiling ``LEAVES`` into this cache."""
     if (os.cpu_count() or 1) < 2 or not LEAVES.exists():
         return None
-    return subprocess.Popen([sys.executable, "-m", "omni_server.first_start", "--leaves"], stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    return subprocess.Popen([sys.executable, "-m", "omni_server.first_start", "--leaves", str(os.getpid())],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
 
 
 def stale_leaves(leaves: list[tuple] | None = None) -> list[str]:
@@ -272,8 +275,8 @@ def compile_all(workers: int | None = None, out=sys.stdout) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["--leaves"]:
-        compile_leaves()
+    if sys.argv[1:2] == ["--leaves"]:
+        compile_leaves(parent=int(sys.argv[2]))
     elif sys.argv[1:2] == ["--record-into"]:
         _record_into(Path(sys.argv[2]))
     elif sys.argv[1:] == ["--record"]:

@@ -1,6 +1,7 @@
-"""The start: ``run --duration 1`` as a newcomer starts it, with an empty compile cache (cold) and
-again with the cache it filled (warm), ``REPEATS`` times each. Each start is timed from its
-process's launch to its first line, its first status line (``rate ... Hz | ...``) and its exit.
+"""The start: ``run --duration 1`` (zenoh off) as a newcomer starts it, with an empty compile
+cache (cold) and again with the cache it filled (warm), ``REPEATS`` times each. Each start is
+timed from its process's launch to its first line, its first status line (``rate ... Hz | ...``)
+and its exit.
 
 With ``--before REV`` the same starts of the package at git revision REV (a worktree of this
 repository, imported ahead of the installed package) run side by side, alternating with today's,
