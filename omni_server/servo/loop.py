@@ -286,7 +286,7 @@ def loop_start(control, lc, now):
     control.i8[CT.running] = 1
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def loop_tick(args, lc, work, now, imposed):
     """One tick of ``args`` (LoopArgs) started at ``now`` (ns) against the deadline in ``lc``
     (LOOP_COUNTERS; the clock's owner sets the next one): the watchdogs, the freshest geometry
