@@ -87,24 +87,12 @@ class Progress:
     (``done``: the loop has compiled), when it also stops the ``helper`` process, if any."""
 
     def __init__(self, out=sys.stdout, announced: bool = False, started: float | None = None, helper=None):
-        from numba.core import event
+        from numba.core import event  # here, not at the top: launch.py imports this before numba
 
         self.out, self.announced, self.tty, self.helper = out, announced, out.isatty(), helper
         self.started = time.monotonic() if started is None else started
         self.shown = False
-        progress = self
-
-        class Listener(event.Listener):
-            def on_start(self, ev):
-                func = ev.data["dispatcher"].py_func
-                if func.__module__.startswith("omni_server"):  # not numba's own overloads
-                    progress.compiling(func.__qualname__)
-
-            def on_end(self, ev):
-                pass
-
-        self._event, self._listener = event, Listener()
-        event.register("numba:compile", self._listener)
+        self._event, self._listener = event, _listen(lambda func, args: self.compiling(func.__qualname__))
 
     def compiling(self, name: str) -> None:
         if not self.announced:
@@ -129,24 +117,32 @@ class Progress:
             self.out.flush()
 
 
-def _compiles_of(fn) -> list[tuple]:
-    """(module, qualname, argument types) of each of the package's kernels numba compiles while
-    ``fn()`` runs, in order."""
+def _listen(call):
+    """Register, for numba's compile events, a listener that calls ``call(py_func, argument
+    types)`` as each of the package's own kernels starts compiling (not numba's overloads)."""
     from numba.core import event
-
-    seen = []
 
     class Listener(event.Listener):
         def on_start(self, ev):
             func = ev.data["dispatcher"].py_func
             if func.__module__.startswith("omni_server"):
-                seen.append((func.__module__, func.__qualname__, ev.data["args"]))
+                call(func, ev.data["args"])
 
         def on_end(self, ev):
             pass
 
     listener = Listener()
     event.register("numba:compile", listener)
+    return listener
+
+
+def _compiles_of(fn) -> list[tuple]:
+    """(module, qualname, argument types) of each of the package's kernels numba compiles while
+    ``fn()`` runs, in order."""
+    from numba.core import event
+
+    seen = []
+    listener = _listen(lambda func, args: seen.append((func.__module__, func.__qualname__, args)))
     try:
         fn()
     finally:
@@ -223,7 +219,6 @@ def _one_device() -> None:
     """``run``'s default, for a tenth of a second and recorded: its loop and every kernel its
     threads and recorder compile."""
     import contextlib
-    import tempfile
 
     from .cli import main
 
