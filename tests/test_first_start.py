@@ -92,3 +92,10 @@ def test_compile_fills_the_cache_and_says_how_long_it_took():
         assert any(line.strip().startswith(f"{job}: ") for line in out), out
     assert out[-1].startswith("compiled the kernels in ") and float(out[-1].split()[4]) > 0
     assert first_start.warm()
+
+
+def test_bench_startup_against_a_revision_that_is_not_there_is_one_line():
+    r = run_cli("bench", "startup", "--before", "no-such-revision", timeout=120)
+    assert r.returncode == 2 and r.stdout == "", r.stdout
+    assert r.stderr.splitlines()[-1].startswith("omni-server: error: --before no-such-revision: no worktree"), r.stderr
+    assert "Traceback" not in r.stderr

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Config
+from ..errors import UsageError
 
 REPEATS = 3
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,7 +51,10 @@ def start(cache: Path, cwd: Path, pythonpath: str | None, timeout_s: float = 900
 
 def _worktree(rev: str, into: Path) -> Path:
     path = into / "before"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev], check=True, capture_output=True)
+    made = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev], capture_output=True, text=True)
+    if made.returncode != 0:
+        reason = (made.stderr.strip().splitlines() or ["git worktree add failed"])[-1]
+        raise UsageError("--before", rev, f"no worktree of this repository at that revision ({reason[:200]})")
     return path
 
 
