@@ -28,12 +28,12 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
-from . import drivers, kinematics
+from . import drivers
+from .arm import Arm
 from .device import MODELS, DeviceModel
 from .bounded import MAX_DEPTH, excess
 from .drivers.settings import OpenHapticsSettings, SimSettings
 from .errors import ConfigError, OmniWarning, describe
-from .kinematics import Arm
 from .setting import setting
 
 DEFAULTS_SOURCE = "<built-in defaults>"
@@ -290,7 +290,9 @@ class BaseConfig:
 
     def pose(self):
         """(12,) kinematics.BASE_POSE, as the servo loop takes it."""
-        return kinematics.base_pose(self.position, self.yaw)
+        from .kinematics import base_pose  # the kernels' module: a command that runs none loads no compiler
+
+        return base_pose(self.position, self.yaw)
 
     def problems(self) -> list[tuple[str, str]]:
         if max(abs(v) for v in self.position) > MAX_BASE_M:

@@ -12,7 +12,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from .kinematics import OMNI, Arm
+from .arm import OMNI, Arm
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from .conftest import ROOT
 
 PKG = ROOT / "omni_server"
 #: Modules of the core: pure kernels and the constants and errors they use.
-CORE = {"kinematics", "tolerances", "errors", "faults", "rendering", "words"}
+CORE = {"arm", "kinematics", "tolerances", "errors", "faults", "rendering", "words"}
 ALLOWED_EXTERNAL = {"numpy", "numba", "math", "__future__", "collections", "dataclasses", "typing"}
 
 

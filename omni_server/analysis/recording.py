@@ -463,11 +463,13 @@ def analyze(path: str | Path, out_dir: str | Path, device_name: str | None = Non
     of several. A device placed in the scene by a base pose is analysed in its own frame. A scene that no longer loads is left out of
     the trajectory figure and its error is kept in the summary as "scene_error".
     """
-    # MCAP and trimesh/FCL load only when a file is analysed, not for ``summarize``.
+    # MCAP and trimesh/FCL load only when a file is analysed, not for ``summarize``; the scene's
+    # once the file has read.
     from ..recording.reader import read
-    from ..recording.resim import recorded_config, recorded_scene
 
     records, _, metadata = read(path, device_name)
+    from ..recording.resim import recorded_config, recorded_scene
+
     config = recorded_config(metadata, str(path))
     device = config.device
     placed = config.base.placed

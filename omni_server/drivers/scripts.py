@@ -13,7 +13,6 @@ import io
 from functools import partial
 
 import numpy as np
-import trimesh
 
 from .. import kinematics as kin
 from ..config import read_text
@@ -47,7 +46,7 @@ def nearest_surface(scene, point) -> tuple[np.ndarray, np.ndarray, int]:
     """The scene's surface point nearest to ``point``: (point m, outward normal, object index)."""
     best = (np.inf, None, None, -1)
     for i, obj in enumerate(scene.objects):
-        cp, dist, tri = trimesh.proximity.closest_point(obj.mesh, np.asarray(point, float)[None])
+        cp, dist, tri = obj.mesh.nearest.on_surface(np.asarray(point, float)[None])
         if dist[0] < best[0]:
             best = (dist[0], cp[0], obj.mesh.face_normals[tri[0]], i)
     return best[1], best[2], best[3]

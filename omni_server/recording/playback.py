@@ -16,9 +16,7 @@ import numpy as np
 from ..config import ZenohConfig
 from ..errors import ComponentError
 from ..notes import Notes
-from ..servo.params import assemble
 from .reader import RecordingError, read
-from .resim import recorded_config, recorded_device, recorded_driver, recorded_scene
 
 #: Records are handed to the publisher this often (s), like the live edge.
 STEP = 0.002
@@ -37,6 +35,10 @@ class Playback:
         records, _, metadata = read(path, device)
         if not speed > 0:
             raise RecordingError(path, f"--speed must be > 0, got {speed}")
+        # Here: the scene's and the loop's imports take a second, and a bad file is told at once.
+        from ..servo.params import assemble
+        from .resim import recorded_config, recorded_device, recorded_driver, recorded_scene
+
         self.speed = speed
         # The recorded device and scene, on this machine's zenoh settings; commands are refused.
         self.config = dataclasses.replace(recorded_config(metadata, self.path, ["control.allow_remote=false"]),
