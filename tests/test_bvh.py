@@ -23,11 +23,11 @@ def brute_first_crossing(a, b, tris, normals, two_sided):
     da, db = np.einsum("ij,ij->i", normals, a - v0), np.einsum("ij,ij->i", normals, b - v0)
     side = np.where(da < 0, -1.0, 1.0)
     ok = ((da >= 0) | two_sided) & (side * db < 0)
-    with np.errstate(all="ignore"):
-        t = np.where(ok, da / (da - db), np.inf)
-    p = a + t[:, None] * (b - a)
-    bary = trimesh.triangles.points_to_barycentric(tris, np.where(np.isfinite(p), p, 0.0))
-    t = np.where(ok & np.all(bary >= -1e-9, axis=1), t, np.inf)
+    t = np.full(len(tris), np.inf)
+    crossing = np.flatnonzero(ok)  # the plane's crossings only: the barycentric test is the cost
+    tc = da[crossing] / (da[crossing] - db[crossing])
+    bary = trimesh.triangles.points_to_barycentric(tris[crossing], a + tc[:, None] * (b - a))
+    t[crossing] = np.where(np.all(bary >= -1e-9, axis=1), tc, np.inf)
     return t.min(), np.flatnonzero(t <= t.min() * (1 + 1e-9) + 1e-15)
 
 
