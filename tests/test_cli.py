@@ -46,7 +46,9 @@ def test_usage_errors_exit_2(cli):
 
 
 def test_bench_kinematics_prints_the_figures(cli):
-    r = cli("bench", "kinematics", timeout=300)
+    import os
+
+    r = cli("bench", "kinematics", timeout=300, env={**os.environ, "OMNI_BENCH_QUICK": "1"})
     assert r.returncode == 0, r.stderr
     figures = json.loads(r.stdout)["kinematics"]
     assert figures["per_tick"]["numba_from_python_ns"]["median_ns"] > 0

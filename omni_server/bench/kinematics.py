@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -67,6 +68,9 @@ def side_by_side(numba_fn, numpy_fn, rounds: int = ROUNDS) -> np.ndarray:
 
 
 def run(config, args) -> dict:
+    # OMNI_BENCH_QUICK=1: a smoke run for the tests, a tenth of the batch and three rounds.
+    quick = os.environ.get("OMNI_BENCH_QUICK") == "1"
+    batch, rounds = (BATCH // 10, 3) if quick else (BATCH, ROUNDS)
     arm = config.device.arm
     p = arm.params
     rng = np.random.default_rng(0)
@@ -81,10 +85,10 @@ def run(config, args) -> dict:
     _jitted_caller(Qs[:10], F, p, x, J, tau)
     inside = median_s(lambda: _jitted_caller(Qs, F, p, x, J, tau)) / len(Qs) * 1e9
 
-    Q = rng.uniform(-1.5, 1.5, (BATCH, 3))
-    X, JB = np.empty((BATCH, 3)), np.empty((BATCH, 3, 3))
-    t = side_by_side(lambda: kin._forward_jacobian_batch(Q, p, X, JB), lambda: numpy_forward_jacobian(Q, arm))
-    wall_numba, cpu_numba, wall_numpy, cpu_numpy = BATCH / np.median(t, axis=0) / 1e6  # M configs/s
+    Q = rng.uniform(-1.5, 1.5, (batch, 3))
+    X, JB = np.empty((batch, 3)), np.empty((batch, 3, 3))
+    t = side_by_side(lambda: kin._forward_jacobian_batch(Q, p, X, JB), lambda: numpy_forward_jacobian(Q, arm), rounds)
+    wall_numba, cpu_numba, wall_numpy, cpu_numpy = batch / np.median(t, axis=0) / 1e6  # M configs/s
     # The ratio of each round's own pair, then the median: the pair saw the same load.
     ratio_wall, ratio_cpu = np.median(t[:, 2] / t[:, 0]), np.median(t[:, 3] / t[:, 1])
     return {
@@ -98,7 +102,7 @@ def run(config, args) -> dict:
             "targets": {"from_python_ns_max": 2000, "inside_jitted_ns_max": 300},
         },
         "batch": {
-            "what": f"forward + jacobian over {BATCH:,} configurations, one core, medians of {ROUNDS} rounds "
+            "what": f"forward + jacobian over {batch:,} configurations, one core, medians of {rounds} rounds "
             "timing numba and numpy back to back",
             "side_by_side": f"numba {wall_numba:.1f} M configs/s, numpy {wall_numpy:.2f} M configs/s, {ratio_wall:.2f}x "
             f"(the median of the rounds' ratios); CPU time: {cpu_numba:.1f}, {cpu_numpy:.2f}, {ratio_cpu:.2f}x",
