@@ -132,6 +132,27 @@ def test_a_quiet_link_ramps_the_coupling_out_and_a_returning_one_ramps_it_back_i
     assert f[-1] == pytest.approx(1.0), "back in once samples came again"
 
 
+def test_a_debt_left_when_the_link_went_quiet_is_paid_back_as_the_coupling_ramps_in_not_at_once():
+    """The slave's port owes 50 mJ when samples come again, and its tip is moving at 0.1 m/s: at
+    the device's 5 N s/m the damper alone would brake with 0.5 N on the first tick. It ramps in
+    with the coupling instead (it was a 0.095 N step on a live slave)."""
+    params = coupling_params(-1, 0, stiffness=100.0, damping=0.0, role=SLAVE, ramp=0.5, tdpa=True, max_damping=5.0)
+    state, link = coupling_state(), peer_link()
+    state[CS.epoch] = 1.0  # the peer's session, as before the link went quiet: the ledger goes on
+    state[CS.port + PT.e_out] = 0.05  # in debt: the peer's E_in is 0 below
+    v, forces = np.array([0.1, 0.0, 0.0]), []
+    for k in range(600):
+        x = v * k * DT
+        peer(link, k, x, e_in=0.0, received_ns=k * 1_000_000)  # the master right on the slave: no stretch
+        out = np.zeros(3)
+        remote_couple(params, state, Words(link.f8[IN_USE], link.i8[IN_USE]), k * 1_000_000, DT, x, v, 0, np.zeros(3), 1.0, out, np.zeros(6))
+        forces.append(out[0])
+    f = np.array(forces)
+    assert f[-1] == pytest.approx(-0.5), "once in, the damper brakes at its bound: the debt is being paid"
+    assert abs(f[0]) <= 0.5 * DT / 0.5 + 1e-12, "the first tick brakes with one ramp step of it"
+    assert np.abs(np.diff(f)).max() <= 0.5 * DT / 0.5 + 1e-12, "and every tick after by no more"
+
+
 def test_a_peer_whose_device_is_down_takes_the_coupling_out_on_this_side_too():
     params = coupling_params(-1, 0, stiffness=100.0, damping=0.0, role=SLAVE, ramp=0.1, tdpa=False)
     state, link = coupling_state(), peer_link()

@@ -28,7 +28,9 @@ stop for ``timeout`` or the peer says its device is down (faults.TELEOP_LINK). T
 goes limp: nothing drives it from stale samples, and its own scene's forces go on. When samples
 come back the coupling ramps in again, over ``ramp``, with the offset kept, so the slave is eased
 back to the master. Each port is held passive by rendering/tdpa.py while the coupling is in
-(its damper never brakes a device the coupling has let go of).
+(its damper never brakes a device the coupling has let go of, and its bound ramps with the
+coupling: a debt left when the link went quiet is paid back as the coupling comes in, never as
+a jump).
 """
 
 from __future__ import annotations
@@ -209,7 +211,7 @@ def remote_couple(params, state, peer, now_ns, dt, x, v, buttons, f_env, held, o
     for i in range(3):
         out[i] *= gain
     alpha = port_passivity(out, x, v, dt, pf[PS.e_in], scale, params[CP.tdpa] != 0.0 and gain > 0.0, held,
-                           params[CP.max_damping], state[CS.port : CS.port + N_PORT])  # fmt: skip
+                           params[CP.max_damping] * gain, state[CS.port : CS.port + N_PORT])  # fmt: skip
     state[CS.alpha], state[CS.e_peer] = alpha, pf[PS.e_in]
     state[CS.w_min] = min(state[CS.w_min], pf[PS.e_in] - state[CS.port + PT.e_out])
     for i in range(3):
