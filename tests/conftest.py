@@ -1,7 +1,13 @@
+import atexit
 import concurrent.futures
+import json
 import os
+import shutil
+import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import warnings
 from pathlib import Path
@@ -19,9 +25,73 @@ def cli_command(*args) -> list[str]:
 
 
 def run_cli(*args, timeout=120, env=None, **kw) -> subprocess.CompletedProcess:
-    """Run ``omni-server`` as a subprocess."""
+    """Run ``omni-server`` as a process of its own: forked by the zygote (tests/cli_zygote.py),
+    which has the CLI's imports done, when the command runs in this process's environment with
+    no other options than ``cwd``; otherwise the console script itself."""
+    zygote = Zygote.get() if env is None and set(kw) <= {"cwd"} else None
+    if zygote is not None and zygote.env == os.environ:
+        return zygote.run([str(a) for a in args], str(kw.get("cwd") or os.getcwd()), timeout)
     env = {**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"}
     return subprocess.run(cli_command(*args), capture_output=True, text=True, timeout=timeout, env=env, **kw)
+
+
+class Zygote:
+    """The test session's zygote (tests/cli_zygote.py): started on first use, killed at exit."""
+
+    _one: "Zygote | None" = None
+
+    def __init__(self):
+        self.env = dict(os.environ)  # what its children see: run_cli falls back when it changed
+        self.dir = tempfile.mkdtemp(prefix="omni-zygote-")
+        self.path = os.path.join(self.dir, "socket")
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("cli_zygote.py")), self.path], stdout=subprocess.PIPE,
+                                     env={**self.env, "PYTHONUNBUFFERED": "1"}, text=True)  # fmt: skip
+        if self.proc.stdout.readline().strip() != "ready":
+            raise RuntimeError("the CLI zygote did not start")
+        atexit.register(self.close)
+
+    @classmethod
+    def get(cls) -> "Zygote":
+        if cls._one is None:
+            cls._one = cls()
+        return cls._one
+
+    def run(self, args: list[str], cwd: str, timeout: float) -> subprocess.CompletedProcess:
+        out_r, out_w = os.pipe()
+        err_r, err_w = os.pipe()
+        with open(os.devnull, "rb") as stdin, socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as conn:
+            conn.connect(self.path)
+            socket.send_fds(conn, [json.dumps({"args": args, "cwd": cwd}).encode()], [stdin.fileno(), out_w, err_w])
+            os.close(out_w)
+            os.close(err_w)
+            answers = conn.makefile("r")
+            pid = json.loads(answers.readline())["pid"]
+            got: dict[int, bytes] = {}
+            readers = [threading.Thread(target=lambda fd: got.__setitem__(fd, _read_all(fd)), args=(fd,), daemon=True) for fd in (out_r, err_r)]
+            for r in readers:
+                r.start()
+            conn.settimeout(timeout)
+            try:
+                line = answers.readline()
+            except TimeoutError:
+                os.kill(pid, signal.SIGKILL)
+                raise subprocess.TimeoutExpired(cli_command(*args), timeout) from None
+            for r in readers:
+                r.join()
+        returncode = json.loads(line)["returncode"]
+        # As subprocess's text mode reads it: UTF-8, universal newlines.
+        text = {fd: got[fd].decode().replace("\r\n", "\n").replace("\r", "\n") for fd in got}
+        return subprocess.CompletedProcess(cli_command(*args), returncode, text[out_r], text[err_r])
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _read_all(fd: int) -> bytes:
+    with os.fdopen(fd, "rb") as f:
+        return f.read()
 
 
 def descendants(pid: int) -> set[int]:
