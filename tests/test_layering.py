@@ -123,3 +123,12 @@ def test_a_client_and_the_cli_start_without_the_server_side():
     for module in ("trimesh", "omni_server.scene", "omni_server.commands", "omni_server.server", "omni_server.transport.bridge"):
         assert f"'{module}'" not in loaded, module
     assert "'omni_server.transport.session'" in loaded  # the check saw the client's imports
+    # The CLI alone, whose every refusal of its arguments comes before a command's imports, loads
+    # no compiler either (the configuration's arm is arm.py's).
+    alone = subprocess.run([sys.executable, "-c", "import sys, omni_server.cli; print(sorted(sys.modules))"], capture_output=True, text=True,
+                           check=True).stdout  # fmt: skip
+    assert "'numba'" not in alone and "'omni_server.config'" in alone
+    # A recording is read before the scene's and the loop's imports: a bad file is told at once.
+    probe = "import sys, omni_server.recording.playback, omni_server.recording.recover, omni_server.analysis.recording; print(sorted(sys.modules))"
+    loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert "'trimesh'" not in loaded and "'omni_server.recording.reader'" in loaded
