@@ -27,6 +27,7 @@ class Arm:
     params: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        # The kernels' flat vector, in kinematics.ARM_PARAMS's order (tests/test_kinematics.py).
         p = np.array(
             [self.L1, self.L2, self.L3, self.A, *self.waist, *self.shoulder, *self.elbow],
             dtype=np.float64,

@@ -263,3 +263,11 @@ def test_the_drawn_arm_has_the_papers_links_and_ends_at_the_tip(q):
     assert np.allclose(tip, fk_reference(q), atol=1e-12)
     # The elbow is where eq. 2 puts the tip of an arm with no forearm.
     assert np.allclose(elbow, kin.forward(q, kin.Arm(L1, 0.0, L3, A)), atol=1e-12)
+
+
+def test_an_arms_parameter_vector_is_in_the_kernels_layout():
+    arm = kin.Arm(L1=0.1, L2=0.2, L3=0.03, A=0.04, waist=(-0.5, 0.6), shoulder=(0.1, 1.5), elbow=(-0.7, 1.1))
+    ap = kin.ARM_PARAMS.at
+    got = [arm.params[getattr(ap, name)] for name in ("l1", "l2", "l3", "a", "waist_min", "waist_max", "shoulder_min", "shoulder_max",
+                                                     "elbow_min", "elbow_max")]  # fmt: skip
+    assert got == [0.1, 0.2, 0.03, 0.04, -0.5, 0.6, 0.1, 1.5, -0.7, 1.1] and len(arm.params) == kin.N_PARAMS
