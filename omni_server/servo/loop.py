@@ -111,6 +111,14 @@ def loop_state() -> np.ndarray:
     return ls
 
 
+def arm_words(arm) -> np.ndarray:
+    """The arm's parameters (kinematics ARM_PARAMS) as the loop takes them: a writable copy of the
+    frozen ``arm.params``. numba types a read-only array apart, and a device's scheduler hands the
+    loop writable views of its arrays (servo/scheduled.py), so with the frozen one each kind of
+    driver compiled a whole copy of the loop of its own."""
+    return np.array(arm.params)
+
+
 @njit(cache=True, nogil=True)
 def write_record(rec, row, tick, ls, ext, buttons, manip, geometry, flags):
     """Row ``row`` of ``rec`` (f8/i8 record views) from tick ``tick``'s loop state ``ls``, the
