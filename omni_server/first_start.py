@@ -217,13 +217,26 @@ def stale_leaves(leaves: list[tuple] | None = None) -> list[str]:
 
 def _one_device() -> None:
     """``run``'s default, for a tenth of a second and recorded: its loop and every kernel its
-    threads and recorder compile."""
+    threads, publisher and recorder compile; then its re-simulation (``replay --resimulate``),
+    the kinematics ``analyze`` runs on it, and the tick a device's own scheduler calls
+    (OpenHaptics'), which runs the same compiled loop."""
     import contextlib
 
+    from . import kinematics as kin
+    from .analysis.recording import summarize
     from .cli import main
+    from .drivers import openhaptics  # noqa: F401  its servo callback compiles with the module
+    from .recording.resim import Resimulation
+    from .servo.scheduled import scheduled_tick
 
     with tempfile.TemporaryDirectory() as tmp, open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
-        main(["run", "--duration", "0.1", "--set", "zenoh.enabled=false", "--record", str(Path(tmp) / "compile.mcap")])
+        # zenoh on a port of its own: a server already on the default one is left alone
+        main(["run", "--duration", "0.1", "--set", 'zenoh.listen=["tcp/127.0.0.1:0"]', "--record", str(Path(tmp) / "compile.mcap")])
+        resim = Resimulation(str(Path(tmp) / "compile.mcap"))
+        resim.compile()
+        summarize(resim.recorded, resim.config.device.arm, resim.config.servo.rate_hz)
+        kin.singularity(resim.recorded["q"], resim.config.device.arm)
+    scheduled_tick()
 
 
 def _remote_side() -> None:
