@@ -11,7 +11,7 @@ from omni_server import kinematics as kin
 from omni_server.analysis import recording as analysis
 from omni_server.servo.record import TICK_DTYPE
 
-from .conftest import ROOT, run_cli
+from .conftest import ROOT, run_cli_all
 
 RATE = 1000.0
 ARM = kin.OMNI
@@ -160,12 +160,13 @@ def test_a_hesitation_counts_as_one_pause_even_while_trembling():
 @pytest.fixture(scope="module")
 def labyrinth(tmp_path_factory):
     root = tmp_path_factory.mktemp("labyrinth")
-    out = {}
-    for operator in ("healthy", "impaired"):
-        path = root / f"{operator}.mcap"
-        r = run_cli("run", "--scene", "scenes/labyrinth.toml", "--script", "labyrinth", "--operator", operator,
-                    "--duration", "8", "--record", path, "--set", "zenoh.enabled=false", timeout=300, cwd=ROOT)  # fmt: skip
+    out, operators = {}, ("healthy", "impaired")
+    runs = [("run", "--scene", ROOT / "scenes" / "labyrinth.toml", "--script", "labyrinth", "--operator", operator, "--duration", "8",
+             "--record", root / f"{operator}.mcap", "--set", "zenoh.enabled=false") for operator in operators]  # fmt: skip
+    for r in run_cli_all(runs, timeout=300):  # side by side: each is 8 s of real time
         assert r.returncode == 0, r.stderr[-2000:]
+    for operator in operators:
+        path = root / f"{operator}.mcap"
         start = time.perf_counter()
         summary = analysis.analyze(path, root / operator)
         out[operator] = (summary, root / operator, time.perf_counter() - start)
