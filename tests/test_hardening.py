@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import numpy as np
@@ -178,6 +179,43 @@ def test_a_full_disk_stops_only_the_recording_and_says_so():
     stats = [line for line in r.stdout.splitlines() if line.startswith("loop stats: ")][0]
     summary = __import__("json").loads(stats[len("loop stats: "):])
     assert summary["ticks"] == 3050 and summary["last_force_n"] == [0.0, 0.0, 0.0] and "failed" not in summary
+
+
+def test_the_status_line_taking_its_window_races_nothing_on_the_edge_thread():
+    # The edge thread's append and the status line's take ran unlocked: a take between the
+    # append and the trim emptied the window under it (IndexError: deque index out of range),
+    # which failed the edge thread and ended a run with exit 9, seen with two runs side by side.
+    from omni_server.servo.edge import Stats
+    from omni_server.servo.record import TICK_DTYPE
+
+    stats, taken, errors = Stats(1_000_000), [], []
+    batches = 20_000  # 20 ticks each: 400,000 ticks
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+
+    def edge():
+        try:
+            for k in range(batches):
+                batch = np.zeros(20, dtype=TICK_DTYPE)
+                batch["tick"] = np.arange(k * 20, (k + 1) * 20)
+                stats(batch)
+        except Exception as e:
+            errors.append(e)
+
+    thread = threading.Thread(target=edge)
+    try:
+        thread.start()
+        while thread.is_alive():
+            taken.append(stats.take_window())
+        thread.join()
+    finally:
+        sys.setswitchinterval(old)
+    taken.append(stats.take_window())
+    assert errors == []
+    ticks = np.concatenate([w["tick"] for w in taken])
+    assert np.all(np.diff(ticks) > 0), "each record taken once, in order"
+    assert all(len(w) <= Stats.WINDOW + 20 for w in taken)
+    assert stats.ticks == 20 * batches
 
 
 # --- 9. memory that does not grow with the run ----------------------------------------------

@@ -47,6 +47,7 @@ class Stats:
         self.first_t_ns: int | None = None
         self.window: collections.deque = collections.deque()
         self._window_ticks = 0
+        self._window_lock = threading.Lock()  # the edge thread appends, the status line takes
 
     def __call__(self, batch: np.ndarray) -> None:
         if self.first_t_ns is None:
@@ -56,17 +57,19 @@ class Stats:
         self.missed += missed_deadlines(batch["period_error_ns"], self.period_ns)
         self.period_errors.add(batch["period_error_ns"])
         self.compute.add(batch["compute_ns"])
-        self.window.append(batch)
-        self._window_ticks += len(batch)
-        while self._window_ticks - len(self.window[0]) >= self.WINDOW:  # nobody is reading it
-            self._window_ticks -= len(self.window.popleft())
+        with self._window_lock:
+            self.window.append(batch)
+            self._window_ticks += len(batch)
+            while self._window_ticks - len(self.window[0]) >= self.WINDOW:  # nobody is reading it
+                self._window_ticks -= len(self.window.popleft())
         self.last = batch[-1].copy()
 
     def take_window(self) -> np.ndarray:
         """The records since the last call (for the status line), the latest WINDOW at most."""
-        window = list(self.window)
-        self.window.clear()
-        self._window_ticks = 0
+        with self._window_lock:
+            window = list(self.window)
+            self.window.clear()
+            self._window_ticks = 0
         return np.concatenate(window) if window else np.zeros(0, dtype=TICK_DTYPE)
 
     def summary(self) -> dict:
