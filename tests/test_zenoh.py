@@ -123,11 +123,17 @@ def test_a_remote_force_reaches_the_rendered_force_and_expires():
     server.wait(60)
     server.stop()
     r = sink.records
-    pushed = np.flatnonzero(r["force"][:, 1] > 0.79)
-    assert len(pushed) > 0
+    # The remote force as the loop took it (f_ext): one block, as long as its ttl and no longer.
+    pushed = np.flatnonzero(r["f_ext"][:, 1] > 0.79)
+    assert len(pushed) > 0 and np.all(np.diff(pushed) == 1)
     span_s = (r["t_ns"][pushed[-1]] - r["t_ns"][pushed[0]]) * 1e-9
-    assert 0.25 < span_s <= 0.3, span_s  # active for its ttl, no longer
-    assert np.all(r["force"][pushed[-1] + 5 :, 1] == 0)
+    assert 0.25 < span_s <= 0.3, span_s
+    # Rendered whole on every tick without a fault (a fault that zeroes the force, as a stale
+    # scene on a loaded machine does, is not the ttl's business: in one CI run the force held
+    # for 67 ms of the 300), then gone.
+    clean = pushed[r["flags"][pushed] == 0]
+    assert len(clean) > 0 and np.allclose(r["force"][clean], r["f_ext"][clean]), faults.describe(int(np.bitwise_or.reduce(r["flags"][pushed])))
+    assert np.all(r["force"][pushed[-1] + 5 :, 1] == 0) and np.all(r["f_ext"][pushed[-1] + 1 :] == 0)
 
 
 def test_scene_swap_mid_run_from_the_cli_keeps_the_loop_going():
