@@ -305,6 +305,7 @@ def test_live_a_link_that_dies_mid_contact_ramps_out_on_both_sides_and_back_in_w
     kill, back, clutch = 5.5, 6.5, (9.0, 10.0)
     rows = tb.hand(pair.start_gap + tb.PAST_WALL_M, clutch=clutch, clutch_move_m=0.01)
     master, slave = pair.run(50, True, rows=rows, seconds=11.5, record=True, events=[(kill, pair.kill_relay), (back, lambda: pair.start_relay(50))])
+    kill, back = pair.done_at  # the relay dead, and back: as they happened
     t0 = master.t_ns[0] - master.seq[0] * 1_000_000
     for side in (master, slave):
         r = side.records  # the server's own record: the observer hears nothing of the master meanwhile

@@ -113,14 +113,15 @@ FORCE_SENDER = textwrap.dedent(
 def test_a_remote_force_reaches_the_rendered_force_and_expires():
     port = free_port()
     server, sink = server_with_bridge(port, "control.allow_remote=true", "driver.sim.script=idle", "servo.ramp_in_s=0")
-    server.start(duration_s=5.0)
+    server.start(duration_s=120.0)
     while server.control.i8[CT.ticks] < 1500:
         time.sleep(0.01)
+    # The sender's start can take seconds beside other tests: the run lasts until it has sent.
     proc = spawn_python(FORCE_SENDER, endpoint(port))
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert json.loads(out)["ok"] is True
-    server.wait(60)
+    time.sleep(1.0)  # past its ttl
     server.stop()
     r = sink.records
     # The remote force as the loop took it (f_ext): one block, as long as its ttl and no longer.

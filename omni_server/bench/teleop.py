@@ -275,6 +275,7 @@ class Pair:
         self.start_gap = float(slave_start(workdir)[1] - WALL_TOP)
         self.relay_port = free_port()
         self.relay: subprocess.Popen | None = None
+        self.done_at: list[float] = []  # the last run's events, as they happened (run)
 
     def start_relay(self, delay_ms: float) -> None:
         one_way = delay_ms / 2.0
@@ -314,9 +315,10 @@ class Pair:
     def run(self, delay_ms: float, tdpa: bool, *, rows: np.ndarray | None = None, seconds: float = SECONDS, events=(),
             record: bool = False, **extra) -> tuple[Side, Side]:  # fmt: skip
         """One run: the slave starts first, the master once the slave's samples come; ``events``
-        (t s of the master, callable) run as the master's clock passes them. Returns (master,
-        slave), each with its server's summary, and with ``record`` its recording's ticks (what
-        the observer cannot see while the link is down)."""
+        (t s of the master, callable) run as the master's clock passes them, and ``done_at``
+        keeps when each had run (t s of the master: later than asked on a loaded machine).
+        Returns (master, slave), each with its server's summary, and with ``record`` its
+        recording's ticks (what the observer cannot see while the link is down)."""
         rows = hand(self.start_gap + PAST_WALL_M) if rows is None else rows
         np.savetxt(self.dir / "hand.csv", rows, delimiter=",", header="t,x,y,z,buttons", comments="")
         self.start_relay(delay_ms)
@@ -331,9 +333,11 @@ class Pair:
                                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
             _wait(lambda: self.observer.payloads["master"], 120.0, "the master's samples")
             t0 = time.monotonic_ns() - (decode(self.observer.payloads["master"][0]).seq * 1_000_000)
+            self.done_at.clear()
             for at, action in sorted(events, key=lambda e: e[0]):
                 time.sleep(max(0.0, at - (time.monotonic_ns() - t0) * 1e-9))
                 action()
+                self.done_at.append((time.monotonic_ns() - t0) * 1e-9)
             out_m, _ = procs["master"].communicate(timeout=seconds + 120.0)
             procs["slave"].send_signal(signal.SIGINT)
             out_s, _ = procs["slave"].communicate(timeout=60.0)
