@@ -65,8 +65,10 @@ def test_a_subscriber_in_another_process_gets_every_tick_in_order_and_equal(tmp_
     server, sink = server_with_bridge(port)
     out = tmp_path / "got.npy"
     proc = spawn_python(SUBSCRIBER, endpoint(port), out, 3.0)
-    # The subscriber's generator declares on first next(); give it a moment to connect and declare.
-    time.sleep(2.0)
+    # Its imports done (seconds beside other tests), its generator declares on first next(): give
+    # that a moment.
+    assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+    time.sleep(0.5)
     server.start(duration_s=10.0)
     assert server.wait(60)
     server.stop()
