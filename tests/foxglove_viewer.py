@@ -4,7 +4,7 @@ package: ``python foxglove_viewer.py PORT SECONDS OUT [stuck]``.
 It connects with the subprotocol the SDK requires, reads serverInfo and the advertised
 channels, subscribes to every one and keeps what arrives for SECONDS or until the server goes; then it pickles to OUT
 the serverInfo, the advertisements and every message as (channel id, log time ns, payload).
-With ``stuck`` it subscribes, prints "stuck" and never reads again.
+It prints "subscribed" once it has; with ``stuck`` it prints "stuck" instead and never reads again.
 """
 
 import asyncio
@@ -34,6 +34,7 @@ async def view(port: int, seconds: float, out: str, stuck: bool) -> None:
         if stuck:
             print("stuck", flush=True)
             await asyncio.sleep(3600)
+        print("subscribed", flush=True)
         messages, texts = [], []
         end = time.monotonic() + seconds
         while (left := end - time.monotonic()) > 0:

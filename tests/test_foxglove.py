@@ -94,6 +94,7 @@ def test_a_live_view_shows_the_run_to_viewers_in_other_processes_and_a_stuck_one
         assert stuck.stdout.readline().strip() == "stuck"
         time.sleep(1.0)  # the second viewer comes late: the scene went out at start
         seeing = viewer(view, 60, tmp_path / "seen.pkl")
+        assert seeing.stdout.readline().strip() == "subscribed", seeing.stderr.read()  # its start takes seconds on a busy machine
         time.sleep(3.0)
         with Client(endpoint(port)) as client:
             client.load_scene(REMOTE_WALL.format(k=400.0))  # however long a busy machine takes

@@ -124,6 +124,7 @@ def test_subscribe_churn_on_the_scene_costs_the_view_no_memory_and_the_other_vie
         stuck = viewer(view, 60, tmp_path / "stuck.pkl", "stuck")  # subscribes to everything, never reads
         assert stuck.stdout.readline().strip() == "stuck"
         seeing = viewer(view, 60, tmp_path / "seen.pkl")
+        assert seeing.stdout.readline().strip() == "subscribed", seeing.stderr.read()
         time.sleep(3.0)
         before = rss_mb(proc.pid)
         with handshaken(view) as churner:  # never reads a byte the server sends
