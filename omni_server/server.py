@@ -148,7 +148,7 @@ class Server(ServerCommands):
 
     def _args(self) -> L.LoopArgs:
         geometry = Geometry(self.exchange.shared, self.exchange.private, self.arena.slots, every_object(self.exchange.max_objects))
-        servo = L.Servo(self.driver.io, L.arm_words(self.arm), self.base_pose, self.control, self.safety, self.loop_state)
+        servo = L.Servo(self.driver.io, L.arm_params(self.arm), self.base_pose, self.control, self.safety, self.loop_state)
         return L.LoopArgs(servo, self.feedback, geometry, self.ring.arrays)
 
     def lead(self, followers: list["Server"], groups, coupling=None) -> None:

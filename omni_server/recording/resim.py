@@ -151,7 +151,7 @@ class Resimulation:
         every = every_object(n_objects)
         view = SceneView(meta, scene.mesh, every, every, self.materials, effects)
         recorded = Recorded(self.env, self.ext)
-        servo = L.Servo(d.io, L.arm_words(c.device.arm), c.base.pose(), self.params.control, self.params.safety, L.loop_state())
+        servo = L.Servo(d.io, L.arm_params(c.device.arm), c.base.pose(), self.params.control, self.params.safety, L.loop_state())
         chunk = CHUNK if speed is None else 100
         t_rec = (self.recorded["t_ns"] - self.recorded["t_ns"][0]) * 1e-9 if n else np.zeros(0)
         start = time.perf_counter()

@@ -111,7 +111,7 @@ def loop_state() -> np.ndarray:
     return ls
 
 
-def arm_words(arm) -> np.ndarray:
+def arm_params(arm) -> np.ndarray:
     """The arm's parameters (kinematics ARM_PARAMS) as the loop takes them: a writable copy of the
     frozen ``arm.params``. numba types a read-only array apart, and a device's scheduler hands the
     loop writable views of its arrays (servo/scheduled.py), so with the frozen one each kind of

@@ -135,7 +135,7 @@ def _tick(user, stop, imposed):
 def scheduled_tick():
     """The tick as a cfunc, built on first use: only a device with its own scheduler pays for
     its compile, and only once per cache. It calls the same compiled ``loop_tick`` as run_rig
-    (the array types match: loop.arm_words), so the compile is the table's unpacking alone."""
+    (the array types match: loop.arm_params), so the compile is the table's unpacking alone."""
     return cfunc(types.uint32(types.voidptr, types.int64, types.int64), nogil=True, cache=True)(_tick)
 
 
