@@ -139,11 +139,19 @@ def test_the_keeper_idles_on_the_servos_cpu_and_dies_with_the_server(fifo):
     server = running(Server(load_config(None, ["zenoh.enabled=false", f"servo.sched_fifo={fifo}"])))
     try:
         keeper = server.placement.keeper.pid
+        # so the kernel does not see an idle CPU there to put others' woken threads on; or one
+        # which the SCHED_OTHER servo preempts at once
+        lowered = (lambda: keeper_policy(keeper) == (os.SCHED_OTHER, 19)) if server.servo.realtime else (lambda: keeper_policy(keeper)[0] == os.SCHED_IDLE)
+        # The keeper pins and lowers itself as its first acts; its interpreter's start takes up to
+        # seconds beside other tests, and till then it has its parent's placement.
+        deadline = time.monotonic() + 30
+        while not (os.sched_getaffinity(keeper) == {server.servo_cpu} and lowered()) and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert os.sched_getaffinity(keeper) == {server.servo_cpu}
         assert server.servo.realtime == (fifo == "true" and fifo_permitted())
-        if server.servo.realtime:  # so the kernel does not see an idle CPU there to put others' woken threads on
+        if server.servo.realtime:
             assert keeper_policy(keeper) == (os.SCHED_OTHER, 19)
-        else:  # which the SCHED_OTHER servo preempts at once
+        else:
             assert keeper_policy(keeper)[0] == os.SCHED_IDLE
     finally:
         server.stop()
